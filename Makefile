@@ -3,7 +3,7 @@ PY ?= python3
 VENV ?= .venv
 BIN := $(VENV)/bin
 
-.PHONY: setup setup-openpi-client test reproduce-quick bench
+.PHONY: setup setup-openpi-client setup-lerobot test test-lerobot reproduce-quick bench
 
 setup:
 	$(PY) -m venv $(VENV)
@@ -19,8 +19,22 @@ setup-openpi-client:
 	$(PY) -m venv $(OPENPI_CLIENT_VENV)
 	$(OPENPI_CLIENT_VENV)/bin/pip install -q openpi-client==0.1.2 typing_extensions
 
+# The LeRobot backends in their own venv: LeRobot 0.6 needs Python >= 3.12 (and pulls its CUDA
+# torch wheel, ~5 GB). PY312 finds a python3.12 on PATH or under pyenv.
+LEROBOT_VENV ?= .venv-lerobot
+PY312 ?= $(shell for p in python3.12 $$(pyenv root 2>/dev/null)/versions/3.12*/bin/python3.12; do \
+	"$$p" -c 'import sys; assert sys.version_info[:2] == (3, 12)' 2>/dev/null && { echo "$$p"; break; }; done)
+setup-lerobot:
+	@test -n "$(PY312)" || { echo "setup-lerobot: no Python 3.12 found (set PY312=...)"; exit 1; }
+	$(PY312) -m venv $(LEROBOT_VENV)
+	$(LEROBOT_VENV)/bin/pip install -q --upgrade pip
+	$(LEROBOT_VENV)/bin/pip install -q -e ".[lerobot,dev]"
+
 test:
 	$(BIN)/python -m pytest -q -n 2
+
+test-lerobot:
+	HF_HUB_OFFLINE=1 $(LEROBOT_VENV)/bin/python -m pytest -q -rs tests/lerobot
 
 OUT ?=
 reproduce-quick:

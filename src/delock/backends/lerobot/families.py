@@ -1,0 +1,133 @@
+"""What differs between LeRobot's pi0.5, pi0 and SmolVLA, as data plus two small seams.
+
+Each `Family` names the policy class, the parameter globs of the visual encoder (θ_v) and its
+projector, the LoRA groups (VLM r16/α16, action expert r32/α32, attention + FFN Linear layers)
+and the small projections that stay trainable under LoRA. The two seams are the only model
+calls CPG makes: `prefix(model, images, img_masks, tokens, masks, state)` runs the prefix once
+(KV cache), `denoise(model, prefix, state, x_t, t)` runs the action expert once.
+"""
+
+from __future__ import annotations
+
+import importlib
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import torch
+from torch import Tensor
+
+_PALI = "model.paligemma_with_expert.paligemma.model"
+_ATTN_FFN = r"(self_attn\.(q|k|v|o)_proj|mlp\.(gate|up|down)_proj)"
+
+
+@dataclass(frozen=True)
+class Prefix:
+    """The prompt-dependent context of a chunk: the prefix pad mask and its KV cache, rows as stacked."""
+
+    pad_masks: Tensor
+    cache: Any
+
+
+@dataclass(frozen=True)
+class Family:
+    backend: str                          # the --backend name
+    policy_path: str                      # "module:Class"
+    vision: tuple[str, ...]               # globs of θ_v (the visual encoder)
+    projector: tuple[str, ...]            # globs of the vision → VLM projector
+    vlm_lora: str                         # regex over module names (peft target_modules, full match)
+    expert_lora: str
+    projections: tuple[str, ...]          # trainable under LoRA (action in/out, time MLP, state)
+    state_in_prefix: bool                 # SmolVLA: state is a prefix token
+    state_in_suffix: bool                 # pi0: state enters the expert's input
+    state_in_prompt: bool                 # pi0.5: discretized state is part of the prompt text
+    prefix: Callable[..., Prefix]
+    denoise: Callable[..., Tensor]
+
+    def policy_class(self):
+        module, name = self.policy_path.split(":")
+        return getattr(importlib.import_module(module), name)
+
+
+# --- pi0 / pi0.5 (PaliGemma + Gemma expert) ------------------------------------------------------
+
+def _pi_prefix(model, images, img_masks, tokens, masks, state) -> Prefix:
+    from lerobot.policies.common.vla_utils import make_att_2d_masks, prepare_attention_masks_4d
+
+    embs, pad_masks, att_masks = model.embed_prefix(images, img_masks, tokens, masks)
+    att_4d = prepare_attention_masks_4d(make_att_2d_masks(pad_masks, att_masks))
+    # The stock sampler selects eager attention for the prefix pass; so do we (same numbers).
+    model.paligemma_with_expert.paligemma.model.language_model.config._attn_implementation = "eager"  # noqa: SLF001
+    _, cache = model.paligemma_with_expert.forward(attention_mask=att_4d, position_ids=torch.cumsum(pad_masks, 1) - 1,
+                                                   past_key_values=None, inputs_embeds=[embs, None], use_cache=True)
+    return Prefix(pad_masks, cache)
+
+
+def _pi05_denoise(model, prefix: Prefix, state, x_t, t) -> Tensor:
+    return model.denoise_step(prefix_pad_masks=prefix.pad_masks, past_key_values=prefix.cache, x_t=x_t, timestep=t)
+
+
+def _pi0_denoise(model, prefix: Prefix, state, x_t, t) -> Tensor:
+    return model.denoise_step(state=state, prefix_pad_masks=prefix.pad_masks, past_key_values=prefix.cache,
+                              x_t=x_t, timestep=t)
+
+
+# --- SmolVLA (SmolVLM + expert) --------------------------------------------------------------------
+
+def _smolvla_prefix(model, images, img_masks, tokens, masks, state) -> Prefix:
+    from lerobot.policies.smolvla.modeling_smolvla import make_att_2d_masks
+
+    embs, pad_masks, att_masks = model.embed_prefix(images, img_masks, tokens, masks, state=state)
+    _, cache = model.vlm_with_expert.forward(attention_mask=make_att_2d_masks(pad_masks, att_masks),
+                                             position_ids=torch.cumsum(pad_masks, 1) - 1, past_key_values=None,
+                                             inputs_embeds=[embs, None], use_cache=model.config.use_cache)
+    return Prefix(pad_masks, cache)
+
+
+def _smolvla_denoise(model, prefix: Prefix, state, x_t, t) -> Tensor:
+    return model.denoise_step(prefix_pad_masks=prefix.pad_masks, past_key_values=prefix.cache, x_t=x_t, timestep=t)
+
+
+_PI_COMMON = dict(
+    vision=(f"{_PALI}.vision_tower.*",),
+    projector=(f"{_PALI}.multi_modal_projector.*",),
+    vlm_lora=rf"model\.paligemma_with_expert\.paligemma\.model\.language_model\.layers\.\d+\.{_ATTN_FFN}",
+    expert_lora=rf"model\.paligemma_with_expert\.gemma_expert\.model\.layers\.\d+\.{_ATTN_FFN}",
+    state_in_prefix=False,
+    prefix=_pi_prefix,
+)
+
+FAMILIES: dict[str, Family] = {f.backend: f for f in (
+    Family(backend="lerobot-pi05", policy_path="lerobot.policies.pi05.modeling_pi05:PI05Policy",
+           projections=("model.action_in_proj.*", "model.action_out_proj.*", "model.time_mlp_in.*",
+                        "model.time_mlp_out.*"),
+           state_in_suffix=False, state_in_prompt=True, denoise=_pi05_denoise, **_PI_COMMON),
+    Family(backend="lerobot-pi0", policy_path="lerobot.policies.pi0.modeling_pi0:PI0Policy",
+           projections=("model.state_proj.*", "model.action_in_proj.*", "model.action_out_proj.*",
+                        "model.action_time_mlp_in.*", "model.action_time_mlp_out.*"),
+           state_in_suffix=True, state_in_prompt=False, denoise=_pi0_denoise, **_PI_COMMON),
+    Family(backend="lerobot-smolvla", policy_path="lerobot.policies.smolvla.modeling_smolvla:SmolVLAPolicy",
+           vision=("model.vlm_with_expert.vlm.model.vision_model.*",),
+           projector=("model.vlm_with_expert.vlm.model.connector.*",),
+           vlm_lora=rf"model\.vlm_with_expert\.vlm\.model\.text_model\.layers\.\d+\.{_ATTN_FFN}",
+           expert_lora=rf"model\.vlm_with_expert\.lm_expert\.layers\.\d+\.{_ATTN_FFN}",
+           projections=("model.state_proj.*", "model.action_in_proj.*", "model.action_out_proj.*",
+                        "model.action_time_mlp_in.*", "model.action_time_mlp_out.*"),
+           state_in_prefix=True, state_in_suffix=False, state_in_prompt=False,
+           prefix=_smolvla_prefix, denoise=_smolvla_denoise),
+)}
+
+
+def get_family(backend: str) -> Family:
+    if backend not in FAMILIES:
+        raise ValueError(f"unknown LeRobot backend {backend!r}; choose from {sorted(FAMILIES)}")
+    return FAMILIES[backend]
+
+
+def family_of(policy) -> Family:
+    """The family of a LeRobot policy instance (by its config type: pi05, pi0, smolvla)."""
+    name = f"lerobot-{policy.config.type}"
+    if name not in FAMILIES:
+        raise ValueError(f"policy type {policy.config.type!r} is not a flow VLA delock supports; "
+                         f"choose from {sorted(FAMILIES)}")
+    return FAMILIES[name]
