@@ -1,0 +1,141 @@
+"""Scripted experts with privileged state: OSC_POSE delta actions from true object poses.
+
+A P-controller steers the end-effector to a waypoint (position error / POS_SCALE, clipped) and
+holds an orientation (axis-angle of R_target R_eef^T / ROT_SCALE). Each episode draws its own
+variation from `rng`: speed (gain), hover and lift heights, a small grasp offset, settle time,
+and per-step action noise, so demos of one scene differ.
+
+- mugs: grasp the cup wall on the side away from the handle (the mug is wider than the gripper's
+  opening), fingers closing along world y, 3 cm below the rim; carry so that the mug's *body origin*
+  (what LIBERO's `On` measures) lands on the plate; lower until it touches; open; retreat.
+- moka pot: the gripper turned 90° about z grasps the handle (a body grasp slips: the pot is as
+  wide as the opening); placed on the stove's cook region the same way.
+- microwave doors: see `DoorExpert`.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from robosuite.utils import transform_utils as T
+
+from delock.suites.libero.sim import POS_SCALE, ROT_SCALE, LiberoSim
+
+OPEN, CLOSE = -1.0, 1.0
+
+
+def _rot_z(angle: float) -> np.ndarray:
+    c, s = np.cos(angle), np.sin(angle)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def steer(sim: LiberoSim, target: np.ndarray, target_mat: np.ndarray, grip: float, gain: float = 1.0) -> np.ndarray:
+    """One OSC_POSE delta action toward a pose."""
+    a = np.zeros(7)
+    a[:3] = np.clip(gain * (target - sim.eef_pos) / POS_SCALE, -1.0, 1.0)
+    err = T.quat2axisangle(T.mat2quat(target_mat @ sim.eef_mat.T))
+    a[3:6] = np.clip(err / ROT_SCALE, -1.0, 1.0)
+    a[6] = grip
+    return a
+
+
+def mug_grasp(sim: LiberoSim, mug: str) -> np.ndarray:
+    """Grasp point on a porcelain mug's wall, on the side away from its handle (-y)."""
+    walls = [(p, s) for p, s in sim.geoms(mug) if s[2] > 0.03]  # the eight tall wall boxes of the cup
+    if not walls:
+        raise ValueError(f"{mug} has no wall geoms: not a porcelain mug")
+    pts = np.array([p for p, _ in walls])
+    axis = pts[:, :2].mean(axis=0)
+    radius = float(np.linalg.norm(pts[:, :2] - axis, axis=1).mean())
+    rim = float(max(p[2] + s[2] for p, s in walls))
+    return np.array([axis[0], axis[1] - radius, rim - 0.03])
+
+
+def moka_grasp(sim: LiberoSim, pot: str) -> np.ndarray:
+    """Grasp point on the moka pot's handle (toward -y of its body)."""
+    top = max(p[2] + s.max() for p, s in sim.geoms(pot))
+    b = sim.body_pos(pot)
+    return np.array([b[0], b[1] - 0.055, top - 0.035])
+
+
+class PickPlaceExpert:
+    """Pick `obj` and put it on `target` (an object, or a fixture site such as flat_stove_1_cook_region)."""
+
+    def __init__(self, sim: LiberoSim, obj: str, target: str, rng: np.random.Generator, kind: str = "mug",
+                 contact_with: str | None = None):
+        if kind not in ("mug", "moka"):
+            raise ValueError(f"kind must be 'mug' or 'moka', got {kind!r}")
+        self.sim, self.obj, self.target, self.kind = sim, obj, target, kind
+        self.contact_with = contact_with or target
+        self.gain = rng.uniform(0.6, 1.0)
+        self.hover = rng.uniform(0.07, 0.12)
+        self.lift = rng.uniform(0.12, 0.18)
+        self.settle = int(rng.integers(6, 12))  # objects are dropped onto the table at reset
+        self.jitter = rng.uniform(-0.004, 0.004, size=2)
+        self.place_jitter = rng.uniform(-0.006, 0.006, size=2)
+        self.noise = rng.uniform(0.0, 0.08)
+        self.rng = rng
+        home = sim.eef_mat
+        self.mat = _rot_z(np.pi / 2) @ home if kind == "moka" else home
+        self.phase, self.t, self.grasp = "settle", 0, None
+        self.offset = np.zeros(3)
+        self.low_z = 0.0
+
+    def _target_xy(self) -> np.ndarray:
+        t = self.target
+        p = self.sim.site_pos(t) if t in self.sim.inner.object_sites_dict else self.sim.body_pos(t)
+        return p[:2] + self.place_jitter
+
+    def _next(self, phase: str) -> None:
+        self.phase, self.t = phase, 0
+
+    def act(self) -> np.ndarray:
+        s, g = self.sim, self.gain
+        self.t += 1
+        ph = self.phase
+        if ph == "settle":
+            a = steer(s, s.eef_pos, self.mat, OPEN, g)
+            if self.t >= self.settle:
+                fn = mug_grasp if self.kind == "mug" else moka_grasp
+                self.grasp = fn(s, self.obj) + np.array([*self.jitter, 0.0])
+                self._next("above")
+        elif ph == "above":
+            goal = self.grasp + [0, 0, self.hover]
+            a = steer(s, goal, self.mat, OPEN, g)
+            if np.linalg.norm(goal - s.eef_pos) < 0.012 or self.t > 80:
+                fn = mug_grasp if self.kind == "mug" else moka_grasp
+                self.grasp = fn(s, self.obj) + np.array([*self.jitter, 0.0])  # settled now: measure again
+                self._next("descend")
+        elif ph == "descend":
+            a = steer(s, self.grasp, self.mat, OPEN, g)
+            if np.linalg.norm(self.grasp - s.eef_pos) < 0.008 or self.t > 50:
+                self._next("close")
+        elif ph == "close":
+            a = steer(s, self.grasp, self.mat, CLOSE, g)
+            if self.t >= 10:
+                self._next("lift")
+        elif ph == "lift":
+            goal = self.grasp + [0, 0, self.lift]
+            a = steer(s, goal, self.mat, CLOSE, g)
+            if s.eef_pos[2] > goal[2] - 0.015 or self.t > 60:
+                self.offset = s.eef_pos - s.body_pos(self.obj)  # carry the body origin, not the gripper
+                self._next("carry")
+        elif ph == "carry":
+            xy = self._target_xy() + self.offset[:2]
+            goal = np.array([*xy, self.grasp[2] + self.lift])
+            a = steer(s, goal, self.mat, CLOSE, g)
+            if np.linalg.norm(goal[:2] - s.eef_pos[:2]) < 0.008 or self.t > 120:
+                self._next("lower")
+        elif ph == "lower":
+            xy = self._target_xy() + self.offset[:2]
+            goal = np.array([*xy, s.eef_pos[2] - 0.03])
+            a = steer(s, goal, self.mat, CLOSE, 0.5 * g)
+            if s.in_contact(self.obj, self.contact_with) or self.t > 60:
+                self._next("release")
+        elif ph == "release":
+            a = steer(s, s.eef_pos, self.mat, OPEN, g)
+            if self.t >= 8:
+                self._next("retreat")
+        else:  # retreat
+            a = steer(s, s.eef_pos + [0, 0, 0.05], self.mat, OPEN, g)
+        a[:6] += self.rng.normal(0.0, self.noise, size=6) * (ph not in ("descend", "close", "lower"))
+        return np.clip(a, -1.0, 1.0)
