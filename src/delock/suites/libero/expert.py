@@ -10,7 +10,8 @@ and per-step action noise, so demos of one scene differ.
   (what LIBERO's `On` measures) lands on the plate; lower until it touches; open; retreat.
 - moka pot: the gripper turned 90° about z grasps the handle (a body grasp slips: the pot is as
   wide as the opening); placed on the stove's cook region the same way.
-- microwave doors: see `DoorExpert`.
+- microwave doors: not scripted yet (`DoorExpert` raises): the T5 scene loads, renders and
+  evaluates its predicates, but has no demonstrations.
 """
 
 from __future__ import annotations
@@ -69,7 +70,7 @@ class PickPlaceExpert:
         self.gain = rng.uniform(0.6, 1.0)
         self.hover = rng.uniform(0.07, 0.12)
         self.lift = rng.uniform(0.12, 0.18)
-        self.settle = int(rng.integers(6, 12))  # objects are dropped onto the table at reset
+        self.settle = int(rng.integers(1, 6))
         self.jitter = rng.uniform(-0.004, 0.004, size=2)
         self.place_jitter = rng.uniform(-0.006, 0.006, size=2)
         self.noise = rng.uniform(0.0, 0.08)
@@ -139,3 +140,22 @@ class PickPlaceExpert:
             a = steer(s, s.eef_pos + [0, 0, 0.05], self.mat, OPEN, g)
         a[:6] += self.rng.normal(0.0, self.noise, size=6) * (ph not in ("descend", "close", "lower"))
         return np.clip(a, -1.0, 1.0)
+
+
+class DoorExpert:
+    """Opening a microwave door along its hinge arc is not scripted yet; T5 has no expert."""
+
+    def __init__(self, sim: LiberoSim, microwave: str, rng: np.random.Generator):
+        self.microwave = microwave
+
+    def act(self) -> np.ndarray:
+        raise NotImplementedError("the LIBERO T5 door-opening expert is not implemented yet (docs/libero.md)")
+
+
+def make_expert(sim: LiberoSim, scene, rng: np.random.Generator):
+    """The expert for a `scenes.Scene`."""
+    if scene.expert in ("mug", "moka"):
+        return PickPlaceExpert(sim, scene.obj, scene.target, rng, scene.expert, scene.contact_with or None)
+    if scene.expert == "door":
+        return DoorExpert(sim, scene.obj, rng)
+    raise ValueError(f"no expert {scene.expert!r}")

@@ -71,9 +71,14 @@ class LiberoSim:
         ctx._set_mujoco_context_and_buffers()
 
     # -- episode ---------------------------------------------------------------------------------
-    def reset(self, seed: int) -> dict:
+    def reset(self, seed: int, settle_steps: int = 5) -> dict:
+        """A new episode; objects are dropped onto the table, so a few still steps let them come to rest."""
         self.env.seed(int(seed) % 2**32)  # LIBERO's placement samplers draw from np.random
         self._obs = self.env.reset()
+        hold = np.zeros(ACTION_DIM)
+        hold[-1] = -1.0
+        for _ in range(settle_steps):
+            self._obs, _, _, _ = self.env.step(hold)
         return self.observe()
 
     def step(self, action: np.ndarray) -> tuple[dict, bool]:
