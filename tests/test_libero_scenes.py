@@ -1,0 +1,72 @@
+"""The LIBERO suite's task table and BDDL files agree with the benchmark spec (no simulator needed)."""
+
+import re
+
+import pytest
+
+from delock.data import GenerateConfig
+from delock.suites import registry, spec
+from delock.suites.libero import scenes
+from delock.suites.libero.config import LiberoConfig
+
+
+@pytest.mark.parametrize("task", scenes.TASK_IDS)
+def test_every_condition_has_a_scene_with_the_benchmark_prompt(task):
+    t = spec.TASKS[task]
+    table = scenes.task_scenes(task)
+    assert sorted(table) == sorted(c.name for c in t.conditions())
+    for c in t.conditions():
+        sc = table[c.name]
+        assert sc.prompt == c.prompt
+        assert scenes.bddl_language(sc.path) == c.prompt  # the BDDL file says exactly the benchmark's prompt
+        assert sc.cameras == t.cameras
+
+
+def _without_language_and_goal(text: str) -> str:
+    text = re.sub(r"\(:language [^)]*\)", "", text)
+    return text[: text.index("(:goal")]
+
+
+@pytest.mark.parametrize("task", scenes.TASK_IDS)
+def test_only_the_instruction_and_goal_differ_between_conditions(task):
+    t = spec.TASKS[task]
+    plain = [scenes.task_scenes(task)[c.name].path.read_text() for c in t.conditions() if not c.ood]
+    assert len({_without_language_and_goal(x) for x in plain}) == 1
+
+
+def test_ood_file_moves_only_the_pot():
+    a = scenes.task_scenes("T1")["in_distribution"].path.read_text()
+    b = scenes.task_scenes("T1")["ood_location"].path.read_text()
+    diff = [(x, y) for x, y in zip(a.splitlines(), b.splitlines()) if x != y]
+    assert len(diff) == 1 and diff[0][0].strip().startswith("(")  # one ranges line
+
+
+def test_pretrain_mix_covers_every_benchmark_prompt():
+    from delock.suites.libero.env import pretrain_scene
+
+    seen = {pretrain_scene(s)[1].prompt for s in range(3000)}
+    for task in scenes.TASK_IDS:
+        assert set(spec.TASKS[task].prompts) <= seen
+    assert {s.prompt for s in scenes.PRETRAIN_EXTRA} <= seen
+
+
+def test_bad_input_is_a_clear_error():
+    with pytest.raises(KeyError, match="LIBERO suite has tasks"):
+        scenes.task_scenes("T3")
+    with pytest.raises(ValueError, match="action_repr"):
+        LiberoConfig(action_repr="joint")
+    with pytest.raises(ValueError, match="workers"):
+        LiberoConfig(workers=0)
+    with pytest.raises(ValueError, match="unknown suite"):
+        registry.suite_config("mujoco")
+    with pytest.raises(ValueError, match="unknown suite"):
+        GenerateConfig(suite="robosuite", task="T2")
+    GenerateConfig(suite="libero", task="T2", episodes=1)
+
+
+def test_tabletop_stays_the_default():
+    from delock.suites.tabletop import SuiteConfig, TabletopEnv
+
+    cfg = registry.suite_config("tabletop", image_size=64)
+    assert isinstance(cfg, SuiteConfig) and registry.suite_of(cfg) == "tabletop"
+    assert isinstance(registry.make_env("T2", 2, cfg), TabletopEnv)
