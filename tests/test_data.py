@@ -123,8 +123,8 @@ def test_generate_config_and_cli(tmp_path, monkeypatch, capsys):
         GenerateConfig(task="T2", pretrain=10)
     with pytest.raises(ValueError, match="exactly one"):
         GenerateConfig()
-    with pytest.raises(ValueError, match="only 'tabletop'"):
-        GenerateConfig(suite="libero", task="T2")
+    with pytest.raises(ValueError, match="unknown suite"):
+        GenerateConfig(suite="robosuite", task="T2")
     with pytest.raises(KeyError, match="unknown task"):
         GenerateConfig(task="T9")
     monkeypatch.chdir(tmp_path)

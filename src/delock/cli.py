@@ -41,6 +41,22 @@ COMMANDS: dict[str, tuple[str, str]] = {
 }
 
 
+# Commands whose implementation depends on the suite: (command, --suite value) -> target.
+SUITE_COMMANDS: dict[tuple[str, str], str] = {
+    ("suite show", "libero"): "delock.suites.libero.show:ShowConfig:run",
+}
+
+
+def _pop_suite(argv: list[str]) -> tuple[str | None, list[str]]:
+    """Split `--suite X` (or `--suite=X`) off the flags."""
+    for k, a in enumerate(argv):
+        if a == "--suite" and k + 1 < len(argv):
+            return argv[k + 1], argv[:k] + argv[k + 2:]
+        if a.startswith("--suite="):
+            return a.split("=", 1)[1], argv[:k] + argv[k + 1:]
+    return None, argv
+
+
 def _usage() -> str:
     width = max(len(n) for n in COMMANDS)
     lines = [
@@ -79,7 +95,13 @@ def main(argv: list[str] | None = None) -> None:
         print(f"delock: unknown command {' '.join(argv[:2])!r}\n\n{_usage()}", file=sys.stderr)
         raise SystemExit(2)
     name, rest = found
-    module_name, config_name, func_name = COMMANDS[name][0].split(":")
+    target = COMMANDS[name][0]
+    suite, rest = _pop_suite(rest)
+    if suite is not None and (name, suite) in SUITE_COMMANDS:  # e.g. `delock suite show --suite libero T5`
+        target = SUITE_COMMANDS[(name, suite)]
+    elif suite is not None and name != "suite show":  # tabletop's show has no --suite flag
+        rest = ["--suite", suite, *rest]
+    module_name, config_name, func_name = target.split(":")
     module = importlib.import_module(module_name)
     config = tyro.cli(getattr(module, config_name), args=rest, prog=f"delock {name}",
                       description=COMMANDS[name][1])

@@ -350,9 +350,8 @@ class GenerateConfig:
     overwrite: bool = False
 
     def __post_init__(self) -> None:
-        if self.suite != "tabletop":
-            raise ValueError(f"suite {self.suite!r}: only 'tabletop' generates demos here "
-                             "(LIBERO data comes with the LIBERO suite)")
+        if self.suite not in ("tabletop", "libero"):
+            raise ValueError(f"unknown suite {self.suite!r}; expected 'tabletop' or 'libero'")
         if (self.task is None) == (self.pretrain is None):
             raise ValueError("pass exactly one of --task T1..T8 or --pretrain N")
         if self.task is not None:
@@ -378,7 +377,13 @@ class GenerateConfig:
 
 def run(cfg: GenerateConfig) -> None:
     t0 = time.perf_counter()
-    ds = generate_demos(cfg.source, cfg.count, cfg.seed, SuiteConfig(image_size=cfg.image_size), cfg.condition)
+    if cfg.suite == "tabletop":
+        ds = generate_demos(cfg.source, cfg.count, cfg.seed, SuiteConfig(image_size=cfg.image_size), cfg.condition)
+    else:  # the suite registry builds the other suites' data (same dataset format)
+        from delock.suites import registry
+
+        ds = registry.generate_demos(cfg.suite, cfg.source, cfg.count, cfg.seed,
+                                     registry.suite_config(cfg.suite, image_size=cfg.image_size), cfg.condition)
     t1 = time.perf_counter()
     path = ds.save(cfg.out_dir(), overwrite=cfg.overwrite)
     t2 = time.perf_counter()

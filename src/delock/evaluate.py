@@ -111,10 +111,10 @@ def model_policy(model: FlowVLA, guidance: GuidanceConfig, flow_steps: int = 10,
 def run_condition(policy: ChunkPolicy, task: str, condition, suite_config, cfg: EvalConfig,
                   guidance_scale: float = 1.0, keep_trajectories: bool = False) -> ConditionResult:
     """Roll out `cfg.trials` episodes of one (task, condition) in one vectorized env."""
-    from delock.suites.tabletop import TabletopEnv
+    from delock.suites.registry import make_env
 
     seeds = cfg.seeds()
-    env = TabletopEnv(task, num_envs=len(seeds), config=suite_config)
+    env = make_env(task, len(seeds), suite_config)  # the suite the config belongs to (tabletop, libero)
     obs = env.reset(seeds, condition=condition)
     prompts = list(env.prompts)
     n = len(seeds)
@@ -143,6 +143,8 @@ def run_condition(policy: ChunkPolicy, task: str, condition, suite_config, cfg: 
             step += 1
             if done.all():
                 break
+    if hasattr(env, "close"):  # LIBERO: stop the simulator processes
+        env.close()
     counts = Counter(a or "nothing" for a in acted_on)
     per_trial = [
         {"seed": s, "success": bool(success[i]), "locked_in": bool(locked[i]), "acted_on": acted_on[i],
@@ -176,7 +178,12 @@ def evaluate_policy(model, meta: dict, cfg: EvalConfig, guidance_scale: float = 
     guidance = GuidanceConfig(scale=guidance_scale, negative_prompts=tuple(meta["negative_prompts"]), interval=interval,
                               rescale=rescale)
     policy = model_policy(model, guidance, flow_steps=cfg.flow_steps, noise_seed=cfg.noise_seed)
-    suite = SuiteConfig(image_size=model.cfg.image_size, action_repr=meta["action_repr"])
+    if meta.get("suite", "tabletop") == "tabletop":
+        suite = SuiteConfig(image_size=model.cfg.image_size, action_repr=meta["action_repr"])
+    else:
+        from delock.suites.registry import suite_config
+
+        suite = suite_config(meta["suite"], image_size=model.cfg.image_size, action_repr=meta["action_repr"])
     chosen = spec.conditions() if conditions is None else [spec.condition(c) for c in conditions]
     return [run_condition(policy, spec.id, c, suite, cfg, guidance_scale, keep_trajectories) for c in chosen]
 
@@ -216,6 +223,7 @@ class EvalRunConfig:
     threads: int = 1
     remote: str | None = None             # ws://host:port of `delock serve`: the policy runs there, the suite here
     task: str | None = None               # with --remote: the task (default: the server checkpoint's)
+    suite: str | None = None              # tabletop or libero (default: the run's recorded suite)
 
 
 def run(cfg: EvalRunConfig) -> dict:
@@ -225,6 +233,8 @@ def run(cfg: EvalRunConfig) -> dict:
     if cfg.run is None:
         raise ValueError("pass --run <run directory> (or --remote ws://host:port)")
     model, meta = load_run(cfg.run)
+    if cfg.suite is not None:
+        meta = dict(meta, suite=cfg.suite)
     w = cfg.guidance_scale
     if w is None:
         w = float(meta.get("guidance_scale", 1.0))
