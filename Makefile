@@ -30,6 +30,19 @@ setup-lerobot:
 	$(LEROBOT_VENV)/bin/pip install -q --upgrade pip
 	$(LEROBOT_VENV)/bin/pip install -q -e ".[lerobot,dev]"
 
+# The LIBERO suite in its own venv (1.6 GB of simulator + assets). Offscreen rendering needs Mesa EGL.
+LIBERO_VENV ?= .venv-libero
+setup-libero:
+	dpkg -s libegl1 libegl-mesa0 libgl1-mesa-dri >/dev/null 2>&1 || \
+	  (apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq libegl1 libegl-mesa0 libgl1-mesa-dri)
+	$(PY) -m venv $(LIBERO_VENV)
+	$(LIBERO_VENV)/bin/pip install -q --upgrade pip
+	$(LIBERO_VENV)/bin/pip install -q torch==2.13.0
+	$(LIBERO_VENV)/bin/pip install -q -e ".[dev,libero]"
+
+test-libero:
+	MUJOCO_GL=egl $(LIBERO_VENV)/bin/python -m pytest -q tests/test_libero_scenes.py tests/test_libero_sim.py
+
 test:
 	$(BIN)/python -m pytest -q -n 2
 
