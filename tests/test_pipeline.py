@@ -50,5 +50,11 @@ def test_reproduce_writes_complete_tables(generalist, tmp_path):
         assert (out / fig).stat().st_size > 0
     # resuming skips finished jobs and rewrites the same table
     before = (out / "jobs" / "T6-sft-s0.json").stat().st_mtime_ns
+    job_files = list((out / "jobs").rglob("*.json"))
+    assert len(job_files) == len(results["jobs"]) + 2  # + the two λ-sweep jobs
+    job_minutes = sum(json.loads(f.read_text()).get("total_seconds", 0.0) for f in job_files) / 60
+    assert job_minutes > 0 and f"job time {job_minutes:.1f} min (sum over all jobs" in tables
     reproduce(cfg)
     assert (out / "jobs" / "T6-sft-s0.json").stat().st_mtime_ns == before
+    # the resumed run reports the finished jobs' own time, not only its own (near-zero) wall time
+    assert f"job time {job_minutes:.1f} min" in (out / "tables.md").read_text()

@@ -23,6 +23,11 @@ def load_jobs(out: Path) -> list[dict]:
     return [json.loads(p.read_text()) for p in sorted((Path(out) / "jobs").glob("*.json"))]
 
 
+def job_seconds(out: Path) -> float:
+    """Compute time recorded by every finished job (post-training, selection, evaluation), λ sweep included."""
+    return sum(json.loads(p.read_text()).get("total_seconds", 0.0) for p in (Path(out) / "jobs").rglob("*.json"))
+
+
 def collect(jobs: list[dict]) -> dict:
     """{(recipe, task, condition): [ConditionResult dicts, one per seed]}."""
     cells: dict = defaultdict(list)
@@ -80,7 +85,9 @@ def write_report(out: Path, cfg, wall_seconds: float | None = None) -> str:
     header = (f"# delock reproduce — {label}\n\n"
               f"date {time.strftime('%Y-%m-%d')}, {cfg.seeds} training seed(s), {cfg.trials} test trials per condition, "
               f"{cfg.steps} post-training steps, λ = {cfg.lam:g}"
-              + (f", wall {wall_seconds / 60:.1f} min" if wall_seconds is not None else "") + "\n")
+              + (f", wall {wall_seconds / 60:.1f} min this invocation" if wall_seconds is not None else "")
+              # A resumed run's wall time misses finished jobs: their own recorded time is summed too.
+              + f", job time {job_seconds(out) / 60:.1f} min (sum over all jobs, λ sweep included)\n")
     parts = [header,
              "## Table 2: novel prompts (T2–T8) and OOD locations (T1, T4) — successes on test seeds\n",
              markdown_table(cells, "table2"),

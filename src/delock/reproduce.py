@@ -136,7 +136,8 @@ def run_job(job: Job, cfg: ReproduceConfig) -> dict:
     if job.lam is not None:  # a λ-sweep job: validation seeds only, every condition
         res = evaluate_policy(policy, meta, EvalConfig(trials=cfg.val_trials, split="validation"))
         out = {"job": dataclasses.asdict(job), "validation": sum(r.successes for r in res) / sum(r.trials for r in res),
-               "vision_drift": meta.get("vision_drift"), "conditions": [r.to_dict(with_trials=False) for r in res]}
+               "vision_drift": meta.get("vision_drift"), "total_seconds": round(time.time() - t0, 1),
+               "conditions": [r.to_dict(with_trials=False) for r in res]}
         atomic_write_json(Path(cfg.out) / "jobs" / job.path, out)
         return out
 
