@@ -164,7 +164,25 @@ def load_run(run_dir: str | Path):
 
     run_dir = Path(run_dir)
     meta = read_json(run_dir / "metadata.json")
+    if _is_lerobot(meta):  # a `delock lerobot posttrain` run (needs delock[lerobot])
+        from delock.backends.lerobot.evaluate import load_lerobot_run, suite_metadata
+
+        meta = suite_metadata(meta)
+        return load_lerobot_run(run_dir, meta), meta
     return TinyVLA.from_pretrained(run_dir / "model"), meta
+
+
+def _is_lerobot(meta: dict) -> bool:
+    return str(meta.get("backend", "")).startswith("lerobot-")
+
+
+def _chunk_policy(model, meta: dict, guidance: GuidanceConfig, cfg: EvalConfig) -> tuple[ChunkPolicy, int]:
+    """The chunk policy of a loaded run and the camera image size it was trained on."""
+    if _is_lerobot(meta):
+        from delock.backends.lerobot.evaluate import lerobot_chunk_policy
+
+        return lerobot_chunk_policy(model, guidance, cfg.flow_steps, cfg.noise_seed), model.image_size
+    return model_policy(model, guidance, flow_steps=cfg.flow_steps, noise_seed=cfg.noise_seed), model.cfg.image_size
 
 
 def evaluate_policy(model, meta: dict, cfg: EvalConfig, guidance_scale: float = 1.0,
@@ -177,13 +195,13 @@ def evaluate_policy(model, meta: dict, cfg: EvalConfig, guidance_scale: float = 
     spec = TASKS[meta["task"]]
     guidance = GuidanceConfig(scale=guidance_scale, negative_prompts=tuple(meta["negative_prompts"]), interval=interval,
                               rescale=rescale)
-    policy = model_policy(model, guidance, flow_steps=cfg.flow_steps, noise_seed=cfg.noise_seed)
+    policy, image_size = _chunk_policy(model, meta, guidance, cfg)
     if meta.get("suite", "tabletop") == "tabletop":
-        suite = SuiteConfig(image_size=model.cfg.image_size, action_repr=meta["action_repr"])
+        suite = SuiteConfig(image_size=image_size, action_repr=meta["action_repr"])
     else:
         from delock.suites.registry import suite_config
 
-        suite = suite_config(meta["suite"], image_size=model.cfg.image_size, action_repr=meta["action_repr"])
+        suite = suite_config(meta["suite"], image_size=image_size, action_repr=meta["action_repr"])
     chosen = spec.conditions() if conditions is None else [spec.condition(c) for c in conditions]
     return [run_condition(policy, spec.id, c, suite, cfg, guidance_scale, keep_trajectories) for c in chosen]
 

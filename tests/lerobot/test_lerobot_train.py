@@ -72,26 +72,6 @@ def test_bad_patterns_and_recipes_are_clear_errors():
         get_family("lerobot-act")
 
 
-@pytest.fixture(scope="module")
-def posttrained(tmp_path_factory):
-    """Export 2 embedded demos as a LeRobotDataset, write a tiny pi0.5 checkpoint, run a two-step
-    DeLock post-train through the CLI."""
-    from delock import cli
-    from delock.backends.lerobot.data import export_lerobot
-    from delock.backends.lerobot.testing import save_tiny_checkpoint, tiny_lerobot
-    from delock.data import generate_demos
-
-    root = tmp_path_factory.mktemp("lerobot")
-    demos = generate_demos("T6", 2, 0)
-    cli.main(["data", "export-lerobot", "--dataset", str(demos.save(root / "demos")), "--out", str(root / "ds")])
-    ckpt = save_tiny_checkpoint(root / "ckpt", "pi05", seed=3, cameras=tuple(demos.images))
-    with tiny_lerobot():
-        cli.main(["lerobot", "posttrain", "--policy-path", str(ckpt), "--dataset", str(root / "ds"),
-                  "--out", str(root / "run"), "--steps", "2", "--batch-size", "2", "--log-every", "1",
-                  "--lr", "1e-3", "--tokenizer", str(ckpt / "tokenizer"), "--threads", "1"])
-    return root, demos
-
-
 def test_exported_dataset_is_a_lerobot_dataset(posttrained):
     from delock.backends.lerobot.data import dataset_tasks, open_dataset
 

@@ -3,7 +3,9 @@ demos written as a LeRobotDataset v3 (`delock data export-lerobot`), so one set 
 both the tiny backend and a LeRobot policy.
 
 Feature names follow LeRobot: `observation.images.<camera>` (H, W, 3 uint8 frames, stored as
-images, not video), `observation.state`, `action`, and the episode's prompt as its task.
+images, not video), `observation.state`, `action`, and the episode's prompt as its task. The
+export also writes `meta/delock.json` (suite, task, action representation): a run trained on it
+records them, so `delock eval` knows which suite task and action space to roll the policy out in.
 """
 
 from __future__ import annotations
@@ -16,6 +18,7 @@ import numpy as np
 import torch
 
 DEFAULT_FPS = 10
+SUITE_META = "meta/delock.json"
 
 
 @dataclass(frozen=True)
@@ -66,7 +69,22 @@ def export_lerobot(demos, out: str | Path, repo_id: str = "delock/tabletop", act
             ds.add_frame(frame)
         ds.save_episode()
     ds.finalize()
+    from delock.checkpoint import atomic_write_json
+
+    source = demos.meta.get("source")
+    atomic_write_json(out / SUITE_META, {"suite": demos.meta.get("suite", "tabletop"), "source": source,
+                                         "task": source if source != "pretrain" else None,
+                                         "action_repr": action_repr,
+                                         "condition": demos.meta.get("condition")})
     return ds
+
+
+def suite_meta(dataset_root: str | Path) -> dict:
+    """What the export recorded about the embedded suite ({} for any other LeRobotDataset)."""
+    from delock.checkpoint import read_json
+
+    path = Path(dataset_root) / SUITE_META
+    return read_json(path) if path.exists() else {}
 
 
 def run_export(cfg: ExportConfig) -> Path:

@@ -6,8 +6,10 @@ runs the steps with LeRobot's own `policy.forward(batch)` loss. A run directory 
 
     adapters.safetensors   LoRA recipes: the adapters + the fully trained parameters (base = metadata["policy_path"])
     model/                 merged export: config.json + model.safetensors + processor JSON, loadable by
-                           the stock `PI05Policy.from_pretrained` (or PI0Policy / SmolVLAPolicy)
-    metadata.json          backend, recipe, LoRA groups, trained prompt (= CPG's τ⁻), drift, configs
+                           the stock `PI05Policy.from_pretrained` (or PI0Policy / SmolVLAPolicy); with
+                           --tokenizer, that tokenizer in model/tokenizer/ (the run then evaluates offline)
+    metadata.json          backend, recipe, LoRA groups, trained prompt (= CPG's τ⁻), drift, configs;
+                           suite / task / action_repr when the dataset came from `delock data export-lerobot`
     param_groups.txt       parts of the policy: trainable / frozen / anchored / LoRA counts
     metrics.jsonl, checkpoint/   from the trainer (loss, anchor penalty, vision drift per logged step)
 """
@@ -106,8 +108,9 @@ def trained_state_dict(policy) -> dict:
             **{k: v.detach().clone() for k, v in policy.state_dict().items() if k in names}}
 
 
-def export_merged(policy, out: Path, preprocessor, postprocessor) -> Path:
-    """The policy with its LoRA folded in, written as LeRobot writes a checkpoint."""
+def export_merged(policy, out: Path, preprocessor, postprocessor, tokenizer: str | None = None) -> Path:
+    """The policy with its LoRA folded in, written as LeRobot writes a checkpoint (plus the local
+    tokenizer the run used: the saved preprocessor names no tokenizer when one was passed in)."""
     from safetensors.torch import save_file
 
     out = Path(out)
@@ -117,11 +120,15 @@ def export_merged(policy, out: Path, preprocessor, postprocessor) -> Path:
     save_file(state, str(out / "model.safetensors"))
     preprocessor.save_pretrained(out)
     postprocessor.save_pretrained(out)
+    if tokenizer is not None:
+        from transformers import AutoTokenizer
+
+        AutoTokenizer.from_pretrained(tokenizer).save_pretrained(out / "tokenizer")
     return out
 
 
 def run(cfg: LerobotPosttrainConfig) -> Path:
-    from delock.backends.lerobot.data import LeRobotBatches, dataset_tasks, open_dataset
+    from delock.backends.lerobot.data import LeRobotBatches, dataset_tasks, open_dataset, suite_meta
     from delock.backends.lerobot.recipes import param_table, prepare
 
     if cfg.threads:
@@ -149,13 +156,16 @@ def run(cfg: LerobotPosttrainConfig) -> Path:
     policy.eval()
     if recipe.adapter == "lora":
         save_tensors(run_dir / "adapters.safetensors", trained_state_dict(policy))
-    export_merged(policy, run_dir / "model", pre, post)
+    export_merged(policy, run_dir / "model", pre, post, cfg.tokenizer)
     meta = {"backend": cfg.backend, "policy_path": str(cfg.policy_path), "dataset": str(cfg.dataset),
             "recipe": recipe.name, "trained_prompt": trained_prompt, "negative_prompts": [trained_prompt],
             "cpg": recipe.cpg, "lora_groups": {"vlm": [family.vlm_lora, 16, 16.0],
                                               "action_expert": [family.expert_lora, 32, 32.0]},
             "vision": list(family.vision) + (list(family.projector) if cfg.anchor_projector else []),
             "train": dataclasses.asdict(train_cfg), "config": {k: str(v) for k, v in dataclasses.asdict(cfg).items()}}
+    suite = suite_meta(dataset.root)  # the embedded suite's task and action space, for `delock eval`
+    if suite.get("task"):
+        meta.update(suite=suite["suite"], task=suite["task"], action_repr=suite["action_repr"])
     if anchor is not None:
         meta["vision_drift"] = anchor.stats()["total"]
     atomic_write_json(run_dir / "metadata.json", meta)

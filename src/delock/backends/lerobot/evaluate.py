@@ -1,0 +1,127 @@
+"""A LeRobot policy as delock's `ChunkPolicy`, so `delock eval` rolls it out on the embedded suite.
+
+The observation mapping is the inverse of `delock data export-lerobot`: camera `c`'s uint8
+(B, H, W, 3) frames become `observation.images.c` as float (B, 3, H, W) in [0, 1] (what a
+LeRobotDataset returns for the exported PNG frames), the state is `observation.state`, the
+prompt is `task`. The policy's own preprocessor (normalise, tokenize) and postprocessor
+(unnormalise) run around `predict_action_chunk`, with CPG when w ≠ 1. Image masks are not passed:
+the export does not store them either (the policy sees the frames it was trained on).
+
+Chunk noise is drawn like `delock.evaluate.model_policy` draws it, from (noise_seed, decision
+step), at LeRobot's padded shape (B, chunk_size, max_action_dim): every method and every w sees
+the same noise.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from delock.guidance import GuidanceConfig
+
+IMAGE_KEY = "observation.images."
+STATE_KEY = "observation.state"
+
+
+@dataclass(frozen=True)
+class LerobotRun:
+    """A post-trained LeRobot run loaded for evaluation: the merged policy and its processors."""
+
+    policy: Any
+    preprocessor: Any
+    postprocessor: Any
+
+    @property
+    def cameras(self) -> tuple[str, ...]:
+        return tuple(k[len(IMAGE_KEY):] for k in self.policy.config.image_features)
+
+    @property
+    def image_size(self) -> int:
+        """The side of the camera frames the policy was trained on (the suite renders at this size)."""
+        shapes = {tuple(f.shape[1:]) for f in self.policy.config.image_features.values()}
+        if len(shapes) != 1 or len(next(iter(shapes))) != 2 or len(set(next(iter(shapes)))) != 1:
+            raise ValueError(f"the embedded suite renders square cameras of one size; the policy expects {shapes}")
+        return int(next(iter(shapes))[0])
+
+
+def raw_observation(obs: dict, prompts: Sequence[str], cameras: Sequence[str]) -> dict:
+    """The env's numpy observation as a raw LeRobot batch (the layout the exported dataset loads as)."""
+    try:
+        images, state = obs["images"], obs["state"]
+    except KeyError as err:
+        raise ValueError(f"observation lacks key {err}; expected 'images' and 'state'") from err
+    missing = [c for c in cameras if c not in images]
+    if missing:
+        raise ValueError(f"the policy needs cameras {list(cameras)}; the observation has no {missing}")
+    raw = {}
+    for cam in cameras:
+        frames = np.asarray(images[cam])
+        if frames.dtype != np.uint8 or frames.ndim != 4 or frames.shape[-1] != 3:
+            raise ValueError(f"camera {cam!r}: expected uint8 (B, H, W, 3) frames, got {frames.dtype} {frames.shape}")
+        raw[IMAGE_KEY + cam] = torch.from_numpy(np.ascontiguousarray(frames)).permute(0, 3, 1, 2).float() / 255
+    raw[STATE_KEY] = torch.from_numpy(np.asarray(state, dtype=np.float32))
+    if len(prompts) != raw[STATE_KEY].shape[0]:
+        raise ValueError(f"{len(prompts)} prompts for a batch of {raw[STATE_KEY].shape[0]} observations")
+    raw["task"] = list(prompts)
+    return raw
+
+
+def chunk_noise(policy, rows: int, noise_seed: int, step: int) -> torch.Tensor:
+    """The flow noise of one decision step (the seed formula of `delock.evaluate.model_policy`)."""
+    cfg = policy.config
+    g = torch.Generator().manual_seed(noise_seed * 1_000_003 + step)
+    return torch.randn(rows, cfg.chunk_size, cfg.max_action_dim, generator=g)
+
+
+def lerobot_chunk_policy(run: LerobotRun, guidance: GuidanceConfig, flow_steps: int = 10, noise_seed: int = 0):
+    """`ChunkPolicy` (obs, prompts, step) -> (B, chunk_size, action_dim) numpy, unnormalised actions."""
+    from delock.backends.lerobot.cpg import negative_tokens, predict_action_chunk
+
+    policy, pre, post = run.policy, run.preprocessor, run.postprocessor
+    cameras = run.cameras
+    device = next(policy.parameters()).device
+
+    def act(obs: dict, prompts: Sequence[str], step: int) -> np.ndarray:
+        raw = raw_observation(obs, prompts, cameras)
+        batch = pre(dict(raw))
+        noise = chunk_noise(policy, len(prompts), noise_seed, step).to(device)
+        # When τ⁺ = τ⁻ (in-distribution, OOD location) CPG is exactly plain sampling: skip it.
+        same = all(p in guidance.negative_prompts for p in prompts)
+        if guidance.never_active or same:
+            actions = policy.predict_action_chunk(batch, noise=noise, num_steps=flow_steps)
+        else:
+            negs = negative_tokens(pre, raw, guidance.negative_prompts)
+            actions = predict_action_chunk(policy, batch, guidance, negs, noise=noise, num_steps=flow_steps)
+        return post(actions).detach().float().cpu().numpy()
+
+    return act
+
+
+def load_lerobot_run(run_dir: str | Path, meta: dict, device: str | None = None) -> LerobotRun:
+    """The run's merged export (`model/`) with its processors; a tokenizer saved with the run
+    (`model/tokenizer/`) replaces the checkpoint's hub one, so a run evaluates offline."""
+    from delock.backends.lerobot.posttrain import load_policy, load_processors
+
+    model_dir = Path(run_dir) / "model"
+    if not (model_dir / "config.json").exists():
+        raise FileNotFoundError(f"{model_dir} holds no merged LeRobot export (config.json); "
+                                "is this a `delock lerobot posttrain` run?")
+    policy, _ = load_policy(meta["backend"], str(model_dir), device)
+    tokenizer = model_dir / "tokenizer"
+    pre, post = load_processors(policy, str(model_dir), tokenizer=str(tokenizer) if tokenizer.is_dir() else None)
+    return LerobotRun(policy.eval(), pre, post)
+
+
+def suite_metadata(meta: dict) -> dict:
+    """Check that the run records the suite fields the evaluator needs (task, action_repr); a run
+    records them when its dataset was written by `delock data export-lerobot`."""
+    missing = [k for k in ("task", "action_repr") if k not in meta]
+    if missing:
+        raise ValueError(f"this LeRobot run records no embedded-suite {' / '.join(missing)}: `delock eval` rolls out "
+                         "runs trained on a `delock data export-lerobot` dataset of one task")
+    return meta
