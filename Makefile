@@ -29,6 +29,8 @@ setup-lerobot:
 	$(PY312) -m venv $(LEROBOT_VENV)
 	$(LEROBOT_VENV)/bin/pip install -q --upgrade pip
 	$(LEROBOT_VENV)/bin/pip install -q -e ".[lerobot,dev]"
+	# delock_pi05 as a native LeRobot policy type (LeRobot imports lerobot_policy_* packages)
+	$(LEROBOT_VENV)/bin/pip install -q --no-deps -e plugins/lerobot_policy_delock
 
 # The LIBERO suite in its own venv (1.6 GB of simulator + assets). Offscreen rendering needs Mesa EGL.
 LIBERO_VENV ?= .venv-libero

@@ -125,9 +125,14 @@ def get_family(backend: str) -> Family:
 
 
 def family_of(policy) -> Family:
-    """The family of a LeRobot policy instance (by its config type: pi05, pi0, smolvla)."""
+    """The family of a LeRobot policy instance: by its config type (pi05, pi0, smolvla), else by the
+    stock class it subclasses (a plugin type such as delock_pi05 is a PI05Policy)."""
     name = f"lerobot-{policy.config.type}"
-    if name not in FAMILIES:
-        raise ValueError(f"policy type {policy.config.type!r} is not a flow VLA delock supports; "
-                         f"choose from {sorted(FAMILIES)}")
-    return FAMILIES[name]
+    if name in FAMILIES:
+        return FAMILIES[name]
+    bases = {f"{c.__module__}:{c.__name__}" for c in type(policy).__mro__}
+    for family in FAMILIES.values():
+        if family.policy_path in bases:
+            return family
+    raise ValueError(f"policy type {policy.config.type!r} is not a flow VLA delock supports; "
+                     f"choose from {sorted(FAMILIES)}")

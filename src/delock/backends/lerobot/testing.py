@@ -85,8 +85,12 @@ def tiny_features(state_dim: int = 3, action_dim: int = 3, cameras: tuple[str, .
     return inputs, outputs
 
 
-def tiny_config(kind: str = "pi05", chunk_size: int = 10, **features):
-    """A PI05Config / PI0Config for the tiny model (CPU, fp32, short prompts, small padded dims)."""
+def tiny_config(kind: str = "pi05", chunk_size: int = 10, plugin: dict | None = None, **features):
+    """A PI05Config / PI0Config / DelockPI05Config for the tiny model (CPU, fp32, short prompts, small
+    padded dims); `plugin` holds the delock_pi05 fields (guidance_scale, negative_prompt, tokenizer_name)."""
+    if plugin and kind != "delock_pi05":
+        raise ValueError("plugin fields apply to kind 'delock_pi05' only")
+    plugin = plugin or {}
     inputs, outputs = tiny_features(**features)
     common = dict(chunk_size=chunk_size, n_action_steps=chunk_size, max_state_dim=8, max_action_dim=8,
                   image_resolution=(TINY_IMAGE, TINY_IMAGE), tokenizer_max_length=48, dtype="float32",
@@ -99,7 +103,11 @@ def tiny_config(kind: str = "pi05", chunk_size: int = 10, **features):
         from lerobot.policies.pi0.configuration_pi0 import PI0Config
 
         return PI0Config(**common)
-    raise ValueError(f"tiny models exist for 'pi05' and 'pi0', not {kind!r}")
+    if kind == "delock_pi05":  # the plugin's type (plugins/lerobot_policy_delock), same tiny pi0.5
+        from lerobot_policy_delock import DelockPI05Config
+
+        return DelockPI05Config(**common, **plugin)
+    raise ValueError(f"tiny models exist for 'pi05', 'pi0' and 'delock_pi05', not {kind!r}")
 
 
 def tiny_policy(kind: str = "pi05", seed: int = 0, **kwargs):
