@@ -17,6 +17,7 @@ from delock.backends.lerobot.testing import raw_batch, tiny_config, tiny_lerobot
 
 POS, NEG = "put mug on right plate", "put mug on left plate"
 CAMS = ("third_person", "wrist")
+VISION = "model.paligemma_with_expert.paligemma.model.vision_tower."
 
 
 @pytest.fixture(scope="module")
@@ -116,6 +117,44 @@ def test_w0_is_the_negative_prompt_and_w2_is_guided(pair):
         plugin.config.guidance_scale = 1.0
 
 
+def test_vision_anchor_in_the_training_loss(tokenizer_dir):
+    from lerobot.policies.pi05.modeling_pi05 import PI05Policy
+    from lerobot_policy_delock.modeling_delock_pi05 import DelockPI05Policy
+
+    lam = 0.25
+    cfg = tiny_config("delock_pi05", cameras=CAMS, plugin={"vision_anchor_lambda": lam, "tokenizer_name": tokenizer_dir})
+    torch.manual_seed(0)
+    with tiny_lerobot():
+        policy = DelockPI05Policy(cfg)
+        stock = PI05Policy(tiny_config("pi05", cameras=CAMS))
+    groups = policy.get_optim_params()  # snapshots θ_v_pre
+    vision = {n for n, _ in policy.named_parameters() if n.startswith(VISION)}
+    anchored = {id(p) for p in groups[0]["params"]}
+    assert groups[0]["weight_decay"] == 0.0 and "weight_decay" not in groups[1]
+    assert anchored == {id(p) for n, p in policy.named_parameters() if n in vision}
+    assert len(groups[0]["params"]) + len(groups[1]["params"]) == len(list(policy.parameters()))
+    # move one vision tensor by c: the penalty is n·c² and the loss is stock + λ·n·c²
+    name = sorted(vision)[0]
+    c = 0.01
+    with torch.no_grad():
+        dict(policy.named_parameters())[name].add_(c)
+    stock.load_state_dict(policy.state_dict())
+    n = dict(policy.named_parameters())[name].numel()
+    raw = raw_batch(2, 3, POS, cameras=CAMS)
+    raw["action"] = torch.rand(2, 10, 3) * 2 - 1
+    pre = tiny_processors(stock)[0]
+    batch = pre(dict(raw))
+    policy.train(), stock.train()
+    torch.manual_seed(9)
+    loss, info = policy(batch)
+    torch.manual_seed(9)
+    ref, _ = stock(batch)
+    assert info["vision_anchor_penalty"] == pytest.approx(n * c * c, rel=1e-4)
+    torch.testing.assert_close(loss, ref + lam * n * c * c, rtol=1e-5, atol=1e-6)
+    loss.backward()  # the penalty's gradient reaches θ_v: 2λ(θ_v − θ_v_pre) on top of the flow loss's
+    assert dict(policy.named_parameters())[name].grad is not None
+
+
 def test_two_step_lerobot_train_runs_and_reloads(posttrained, tokenizer_dir, tmp_path, monkeypatch):
     from lerobot.policies.factory import make_policy, make_pre_post_processors
     from lerobot.configs import PreTrainedConfig
@@ -130,11 +169,12 @@ def test_two_step_lerobot_train_runs_and_reloads(posttrained, tokenizer_dir, tmp
         f"--output_dir={out}", "--policy.device=cpu", "--policy.push_to_hub=false", "--policy.dtype=float32",
         f"--policy.tokenizer_name={tokenizer_dir}", "--policy.chunk_size=10", "--policy.n_action_steps=10",
         "--policy.max_state_dim=8", "--policy.max_action_dim=8", "--policy.image_resolution=[28,28]",
-        "--policy.tokenizer_max_length=48"])
+        "--policy.tokenizer_max_length=48", "--policy.vision_anchor_lambda=1e-3"])
     with tiny_lerobot():
         lerobot_train.main()  # the console script's entry point, in process (the tiny builders are patched here)
     ckpt = out / "checkpoints" / "000002" / "pretrained_model"
-    assert json.loads((ckpt / "config.json").read_text())["type"] == "delock_pi05"
+    saved = json.loads((ckpt / "config.json").read_text())
+    assert saved["type"] == "delock_pi05" and saved["vision_anchor_lambda"] == 1e-3
     # load it as lerobot-eval does (config from the checkpoint, a guidance override, the factory)
     cfg = PreTrainedConfig.from_pretrained(ckpt)
     cfg.pretrained_path, cfg.guidance_scale, cfg.negative_prompt = ckpt, 2.0, demos.prompts[0]
