@@ -139,6 +139,12 @@ def predict_action_chunk(policy, batch: dict, guidance: GuidanceConfig,
     """The policy's `predict_action_chunk(batch, **kwargs)` with CPG. `batch` is preprocessed
     (the positive prompt's tokens in it); `negatives` are (tokens, attention_mask) per negative
     prompt, tokenized by the same preprocessor (see `negative_tokens`)."""
+    family = family_of(policy)
+    steps = kwargs.get("num_steps")
+    if not family.takes_num_steps and steps is not None and steps != policy.config.num_steps:
+        # the stock sampler would silently run config.num_steps; CPG must not run a different count
+        raise ValueError(f"{family.backend} samples config.num_steps = {policy.config.num_steps} Euler steps "
+                         f"and ignores num_steps={steps}; set policy.config.num_steps instead")
     with cpg_sampling(policy, guidance, negatives):
         return policy.predict_action_chunk(batch, **kwargs)
 

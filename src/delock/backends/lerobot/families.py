@@ -43,6 +43,8 @@ class Family:
     state_in_prompt: bool                 # pi0.5: discretized state is part of the prompt text
     prefix: Callable[..., Prefix]
     denoise: Callable[..., Tensor]
+    # pi0/pi0.5's samplers take `num_steps`; SmolVLA's ignores it and always runs config.num_steps
+    takes_num_steps: bool = True
 
     def policy_class(self):
         module, name = self.policy_path.split(":")
@@ -114,7 +116,7 @@ FAMILIES: dict[str, Family] = {f.backend: f for f in (
            projections=("model.state_proj.*", "model.action_in_proj.*", "model.action_out_proj.*",
                         "model.action_time_mlp_in.*", "model.action_time_mlp_out.*"),
            state_in_prefix=True, state_in_suffix=False, state_in_prompt=False,
-           prefix=_smolvla_prefix, denoise=_smolvla_denoise),
+           prefix=_smolvla_prefix, denoise=_smolvla_denoise, takes_num_steps=False),
 )}
 
 

@@ -1,4 +1,4 @@
-"""Tiny, offline LeRobot pi0.5 / pi0 models and a local tokenizer, for tests and the CPU benchmark.
+"""Tiny, offline LeRobot pi0.5 / pi0 / SmolVLA models and a local tokenizer, for tests and the CPU benchmark.
 
 LeRobot hard-codes the model sizes: `get_gemma_config` knows only gemma_300m / gemma_2b, the
 PaliGemma vision tower is SigLIP-So400m, every vocabulary table has 257 152 rows, and the
@@ -9,11 +9,21 @@ code paths. These workarounds live here and nowhere else: real use never enters 
 
 Keep the block open while a tiny model is built or loaded (construction reads the patched
 builders); running an already built model needs nothing.
+
+SmolVLA needs no patching: it reads its VLM's config and processor (`AutoConfig` /
+`AutoProcessor.from_pretrained(vlm_model_name)`) and builds the VLM from the config when
+`load_vlm_weights=False`. `tiny_smolvlm_dir()` writes a tiny `SmolVLMConfig` and `SmolVLMProcessor`
+(with the local tokenizer) to a temporary directory, and the tiny SmolVLA config names that
+directory as its `vlm_model_name`, so the stock classes and processors run offline.
 """
 
 from __future__ import annotations
 
+import atexit
 import contextlib
+import functools
+import shutil
+import tempfile
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -23,6 +33,9 @@ TINY_VOCAB = 512
 TINY_IMAGE = 28          # SigLIP patch 14 → 2×2 = 4 image tokens per camera
 
 _WORDS = ["[PAD]", "[UNK]", "Task", "State", "Action", ":", ";", ",", "."]
+# SmolVLA's model reads these ids from its VLM's tokenizer (image start/end tokens)
+_SMOLVLM_SPECIAL = {"fake_image_token": "<fake_token_around_image>", "global_image_token": "<global-img>",
+                    "image_token": "<image>", "end_of_utterance_token": "<end_of_utterance>"}
 
 
 @contextlib.contextmanager
@@ -107,11 +120,17 @@ def tiny_config(kind: str = "pi05", chunk_size: int = 10, plugin: dict | None = 
         from lerobot_policy_delock import DelockPI05Config
 
         return DelockPI05Config(**common, **plugin)
-    raise ValueError(f"tiny models exist for 'pi05', 'pi0' and 'delock_pi05', not {kind!r}")
+    if kind == "smolvla":  # the VLM comes from the saved tiny config/processor, built without weights
+        from lerobot.policies.smolvla.configuration_smolvla import SmolVLAConfig
+
+        del common["image_resolution"], common["dtype"]
+        return SmolVLAConfig(**common, vlm_model_name=str(tiny_smolvlm_dir()), load_vlm_weights=False,
+                             resize_imgs_with_padding=(TINY_IMAGE, TINY_IMAGE), num_vlm_layers=TINY_DEPTH)
+    raise ValueError(f"tiny models exist for 'pi05', 'pi0', 'smolvla' and 'delock_pi05', not {kind!r}")
 
 
 def tiny_policy(kind: str = "pi05", seed: int = 0, **kwargs):
-    """A freshly initialised tiny PI05Policy / PI0Policy (stock classes)."""
+    """A freshly initialised tiny PI05Policy / PI0Policy / SmolVLAPolicy (stock classes)."""
     import torch
 
     from delock.backends.lerobot.families import get_family
@@ -122,21 +141,51 @@ def tiny_policy(kind: str = "pi05", seed: int = 0, **kwargs):
         return family.policy_class()(tiny_config(kind, **kwargs)).eval()
 
 
-def tiny_tokenizer(extra_words: tuple[str, ...] = ()):
+def tiny_tokenizer(extra_words: tuple[str, ...] = (), special: dict[str, str] | None = None):
     """A word-level fast tokenizer (ids < TINY_VOCAB) built offline: the prompt scaffolding of pi0.5,
-    the 256 state bins, the embedded suite's vocabulary; anything else maps to [UNK]."""
+    the 256 state bins, the embedded suite's vocabulary; anything else maps to [UNK]. `special`
+    names extra special tokens (attribute name → token), e.g. SmolVLM's image tokens."""
     from tokenizers import Tokenizer, models, pre_tokenizers
     from transformers import PreTrainedTokenizerFast
 
     from delock.suites.spec import TASKS
 
     suite = sorted({w for t in TASKS.values() for p in t.prompts for w in p.lower().split()})
-    words = list(dict.fromkeys(_WORDS + [str(i) for i in range(256)] + suite + list(extra_words)))
+    special = special or {}
+    words = list(dict.fromkeys(_WORDS + list(special.values()) + [str(i) for i in range(256)] + suite
+                               + list(extra_words)))
     if len(words) > TINY_VOCAB:
         raise ValueError(f"{len(words)} words do not fit the tiny vocabulary of {TINY_VOCAB}")
     tok = Tokenizer(models.WordLevel({w: i for i, w in enumerate(words)}, unk_token="[UNK]"))
     tok.pre_tokenizer = pre_tokenizers.Sequence([pre_tokenizers.WhitespaceSplit(), pre_tokenizers.Punctuation()])
-    return PreTrainedTokenizerFast(tokenizer_object=tok, unk_token="[UNK]", pad_token="[PAD]")
+    return PreTrainedTokenizerFast(tokenizer_object=tok, unk_token="[UNK]", pad_token="[PAD]",
+                                   **({"extra_special_tokens": special} if special else {}))
+
+
+@functools.cache
+def tiny_smolvlm_dir() -> Path:
+    """A temporary directory (removed at exit) holding a tiny SmolVLM config and processor, for
+    SmolVLA's `vlm_model_name`: a 1-layer 32-wide vision tower on 28² images (patch 14 → 4 image
+    tokens; `scale_factor=1`, no pixel shuffle), a 2-layer 64-wide Llama text model (8 heads of 8,
+    1 KV head) with the tiny vocabulary, and the local tokenizer with SmolVLM's image tokens."""
+    from transformers import SmolVLMConfig, SmolVLMImageProcessor, SmolVLMProcessor, SmolVLMVideoProcessor
+
+    out = Path(tempfile.mkdtemp(prefix="delock-tiny-smolvlm-"))
+    atexit.register(shutil.rmtree, out, ignore_errors=True)
+    tokenizer = tiny_tokenizer(special=_SMOLVLM_SPECIAL)
+    config = SmolVLMConfig(
+        vision_config=dict(hidden_size=32, intermediate_size=64, num_hidden_layers=1, num_attention_heads=2,
+                           image_size=TINY_IMAGE, patch_size=14),
+        text_config=dict(model_type="llama", hidden_size=TINY_WIDTH, intermediate_size=2 * TINY_WIDTH,
+                         num_hidden_layers=TINY_DEPTH, num_attention_heads=8, num_key_value_heads=1,
+                         head_dim=TINY_WIDTH // 8, vocab_size=TINY_VOCAB),
+        scale_factor=1, image_token_id=tokenizer.convert_tokens_to_ids(_SMOLVLM_SPECIAL["image_token"]))
+    config.save_pretrained(out)
+    images = SmolVLMImageProcessor(size={"longest_edge": TINY_IMAGE}, max_image_size={"longest_edge": TINY_IMAGE},
+                                   do_image_splitting=False)
+    SmolVLMProcessor(image_processor=images, tokenizer=tokenizer, video_processor=SmolVLMVideoProcessor(),
+                     image_seq_len=4).save_pretrained(out)
+    return out
 
 
 def tiny_processors(policy, dataset_stats: dict | None = None):
