@@ -1,0 +1,90 @@
+"""Can the tiny VLA learn to bind a concept word to an object? (the generalist's open problem)
+
+Trains a TinyVLA on concept-only demos (T2's three mugs and T8's two labelled doors, every
+prompt of each, 150 episodes per prompt, data seed 7) and rolls it out on validation seeds.
+A model that binds the word succeeds far above chance and moves the named object; one that
+ignores it spreads its choice over the candidates ("acted on").
+
+    python bench/concept_binding.py --steps 5000                           # from scratch, base size
+    python bench/concept_binding.py --steps 5000 --set prefix_depth=4      # a deeper prefix
+    python bench/concept_binding.py --steps 5000 --set stem_channels=16,48 # 8x8 tokens per camera
+    python bench/concept_binding.py --steps 4000 --lr 5e-4 --init src/delock/assets/generalist
+
+--init continues from a checkpoint (the shipped generalist: does more concept-only training
+bind the words it already has?). One seed; 20 trials per prompt.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import torch
+
+from delock.backends.tiny import TinyVLA, TinyVLAConfig
+from delock.batches import DatasetBatches
+from delock.data import generate_demos
+from delock.evaluate import EvalConfig, model_policy, run_condition
+from delock.guidance import GuidanceConfig
+from delock.pretrain import vocabulary
+from delock.suites.spec import TASKS
+from delock.suites.tabletop import SuiteConfig
+from delock.train import TrainConfig, train
+
+BINDING_TASKS = ("T2", "T8")
+
+
+def _override(text: str) -> tuple[str, object]:
+    key, _, value = text.partition("=")
+    if "," in value:
+        return key, tuple(int(v) for v in value.split(","))
+    return key, int(value) if value.lstrip("-").isdigit() else float(value)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--steps", type=int, default=5000)
+    ap.add_argument("--lr", type=float, default=1e-3)
+    ap.add_argument("--init", type=Path, default=None, help="continue from this checkpoint (default: from scratch)")
+    ap.add_argument("--set", nargs="*", default=[], help="TinyVLAConfig overrides for a scratch model, key=value")
+    ap.add_argument("--episodes", type=int, default=150, help="per prompt")
+    ap.add_argument("--trials", type=int, default=20)
+    ap.add_argument("--out", type=Path, default=Path("runs/concept_binding"))
+    args = ap.parse_args()
+    torch.set_num_threads(1)
+    torch.manual_seed(0)
+    t0 = time.time()
+    suite = SuiteConfig(action_repr="absolute")
+    conditions = [(t, c) for t in BINDING_TASKS for c in TASKS[t].conditions() if not c.name.startswith("ood")]
+    data = [generate_demos(t, args.episodes, seed=7, config=suite, condition=c) for t, c in conditions]
+    print(f"data: {sum(d.num_frames for d in data)} frames in {time.time() - t0:.0f}s")
+    if args.init is None:
+        words = vocabulary([p for d in data for p in d.prompts])
+        cfg = TinyVLAConfig.preset("base", words=words, image_size=suite.image_size,
+                                   state_dim=int(data[0].state.shape[1]), **dict(_override(s) for s in args.set))
+        model = TinyVLA(cfg)
+    else:
+        if args.set:
+            raise SystemExit("--set applies to a scratch model only")
+        model = TinyVLA.from_pretrained(args.init).train()
+    train_cfg = TrainConfig(steps=args.steps, batch_size=32, lr=args.lr, warmup_steps=200, schedule="cosine",
+                            log_every=100, checkpoint_every=10**9)
+    train(model, DatasetBatches(data, action_repr="absolute", horizon=model.horizon), train_cfg, args.out)
+    model.eval()
+    t_train = time.time() - t0
+    policy = model_policy(model, GuidanceConfig(1.0, ()))
+    rows = []
+    for task, cond in conditions:
+        r = run_condition(policy, task, cond, suite, EvalConfig(trials=args.trials, split="validation"))
+        rows.append({"task": task, "condition": cond.name, "prompt": cond.prompt, "successes": r.successes,
+                     "trials": r.trials, "acted_on": r.acted_on})
+        print(f"{task} {cond.prompt!r}: {r.successes}/{r.trials}  acted on {r.acted_on}")
+    report = {"args": {k: str(v) for k, v in vars(args).items()}, "train_seconds": round(t_train, 1), "results": rows}
+    (args.out / "binding.json").write_text(json.dumps(report, indent=2))
+    print(f"train {t_train / 60:.1f} min; report {args.out / 'binding.json'}")
+
+
+if __name__ == "__main__":
+    main()
