@@ -26,7 +26,7 @@ def sims():
         sc = scenes.task_scenes(task)[cond]
         key = (sc.bddl, cameras or sc.cameras)
         if key not in made:
-            made[key] = LiberoSim(sc.path, SIZE, cameras or sc.cameras, sc.init_qpos)
+            made[key] = LiberoSim(sc.path, SIZE, cameras or sc.cameras, sc.init_qpos, shuffle=sc.shuffle)
         return made[key], sc
 
     yield get
@@ -34,7 +34,7 @@ def sims():
         s.close()
 
 
-@pytest.mark.parametrize("task", ["T1", "T2", "T6"])
+@pytest.mark.parametrize("task", ["T1", "T2", "T5", "T6"])
 def test_smoke_load_reset_expert_steps_predicate(sims, task):
     from delock.suites.libero.expert import make_expert
 
@@ -63,6 +63,18 @@ def test_t5_predicates_follow_each_door(sims):
     assert sim.body_xpos("microwave_2_microdoorroot")[2] > sim.body_xpos("microwave_1_microdoorroot")[2] + 0.15
 
 
+def test_t5_wrist_first_frame_shows_both_doors_upper_on_top(sims):
+    from delock.suites.libero.expert import door_handle
+
+    sim, _ = sims("T5")
+    obs = sim.reset(5)
+    assert obs["state"][2] > 1.25  # the raised, pitched start pose, not LIBERO's home
+    (r_lo, c_lo), (r_up, c_up) = (sim.camera_pixel("wrist", door_handle(sim, m)) for m in ("microwave_1", "microwave_2"))
+    for r, c in ((r_lo, c_lo), (r_up, c_up)):
+        assert 0 < r < SIZE and 0 < c < SIZE  # both handles are in the first frame
+    assert r_up < r_lo - SIZE / 8  # the upper door is higher in the image
+
+
 def test_t6_left_plate_is_left_in_the_wrist_image(sims):
     sim, _ = sims("T6")
     for seed in range(3):
@@ -72,14 +84,20 @@ def test_t6_left_plate_is_left_in_the_wrist_image(sims):
         assert c_left < SIZE / 2 < c_right
 
 
-@pytest.mark.xfail(reason="known issue: T2's three mugs share one region and LIBERO's sampler can overlap them "
-                          "(seed 11 pushes a mug out of its region), so contact dynamics differ; see docs/libero.md")
 def test_same_seed_same_first_frame_across_conditions(sims):
     a, _ = sims("T2", "in_distribution")
     b, _ = sims("T2", "novel_red")
-    fa, fb = a.reset(11), b.reset(11)
-    for cam in ("third_person", "wrist"):
-        assert np.array_equal(fa["images"][cam], fb["images"][cam])
+    mugs = ("green_porcelain_mug_1", "red_porcelain_mug_1", "blue_porcelain_mug_1")
+    orders = set()
+    for seed in (11, 12, 13, 14):  # seed 11 used to push a mug out of a shared region
+        fa, fb = a.reset(seed), b.reset(seed)
+        for cam in ("third_person", "wrist"):
+            assert np.array_equal(fa["images"][cam], fb["images"][cam])
+        pos = np.array([a.body_pos(m) for m in mugs])
+        gaps = [np.linalg.norm(pos[i, :2] - pos[j, :2]) for i in range(3) for j in range(i + 1, 3)]
+        assert min(gaps) > 0.1  # one region per mug: no two overlap
+        orders.add(tuple(np.argsort(pos[:, 1])))
+    assert len(orders) > 1  # which mug starts where changes with the seed
 
 
 def test_env_interface_in_worker_processes():
@@ -100,7 +118,8 @@ def test_env_interface_in_worker_processes():
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("task,cond", [("T1", "in_distribution"), ("T2", "novel_blue"), ("T6", "novel_right")])
+@pytest.mark.parametrize("task,cond", [("T1", "in_distribution"), ("T2", "novel_blue"), ("T5", "novel_upper"),
+                                       ("T6", "novel_right")])
 def test_full_expert_episode_succeeds(sims, task, cond):
     from delock.suites.libero.expert import make_expert
 
@@ -112,3 +131,5 @@ def test_full_expert_episode_succeeds(sims, task, cond):
         if success:
             break
     assert success
+    if task == "T5":  # only the named door opened
+        assert sim.joint_qpos("microwave_1_microjoint") > -0.3

@@ -32,6 +32,7 @@ class Scene:
     acted_role: str = "object"
     max_steps: int = 300
     init_qpos: tuple[float, ...] | None = None   # Panda joints at reset (None: LIBERO's home pose)
+    shuffle: tuple[str, ...] = ()  # objects whose start regions are permuted per seed (sim.LiberoSim)
 
     @property
     def path(self) -> Path:
@@ -40,6 +41,14 @@ class Scene:
 
 _MUGS = {c: f"{c}_porcelain_mug_1" for c in ("green", "red", "blue")}
 _BOTH, _WRIST = ("third_person", "wrist"), ("wrist",)
+# The three mugs have one start region each (so they never overlap); which mug starts in which
+# region is permuted per seed, so the colour does not give away the position.
+_SHUFFLE = tuple(_MUGS.values())
+
+# T5's start pose: the gripper raised to z ~1.31 m and pitched 45 deg forward (joints 2/4/6 of the
+# Panda; 6 = 2.2 + 45 deg - LIBERO's 3.3 deg home tilt), so the wrist camera's first frame shows both
+# stacked doors, the upper one at the top. LIBERO's home pose looks straight down at the stack's roof.
+T5_INIT_QPOS: tuple[float, ...] = (0.0, 0.0, 0.0, -2.2, 0.0, 2.9284, 0.7854)
 
 
 def _t1(name: str, bddl: str) -> Scene:
@@ -50,9 +59,11 @@ def _t1(name: str, bddl: str) -> Scene:
 SCENES: dict[tuple[str, str], Scene] = {
     ("T1", "in_distribution"): _t1("in_distribution", "T1.bddl"),
     ("T1", "ood_location"): _t1("ood_location", "T1_ood.bddl"),
-    **{("T2", cond): Scene(f"T2_{c}.bddl", f"put {c} mug on plate", _BOTH, "mug", _MUGS[c], "plate_1")
+    **{("T2", cond): Scene(f"T2_{c}.bddl", f"put {c} mug on plate", _BOTH, "mug", _MUGS[c], "plate_1",
+                           shuffle=_SHUFFLE)
        for cond, c in (("in_distribution", "green"), ("novel_red", "red"), ("novel_blue", "blue"))},
-    **{("T5", cond): Scene(f"T5_{p}.bddl", f"open {p} microwave", _WRIST, "door", f"microwave_{m}", acted_role="door")
+    **{("T5", cond): Scene(f"T5_{p}.bddl", f"open {p} microwave", _WRIST, "door", f"microwave_{m}", acted_role="door",
+                           init_qpos=T5_INIT_QPOS)
        for cond, p, m in (("in_distribution", "lower", 1), ("novel_upper", "upper", 2))},
     **{("T6", cond): Scene(f"T6_{side}.bddl", f"put mug on {side} plate", _WRIST, "mug", "porcelain_mug_1", plate,
                            acted_role="target")
@@ -64,7 +75,7 @@ SCENES: dict[tuple[str, str], Scene] = {
 # either side.
 PRETRAIN_EXTRA: tuple[Scene, ...] = tuple(
     Scene(f"P_mugs_{c}_{side}.bddl", f"put {c} mug on {side} plate", _BOTH, "mug", _MUGS[c],
-          "plate_1" if side == "left" else "plate_2")
+          "plate_1" if side == "left" else "plate_2", shuffle=_SHUFFLE)
     for c in ("green", "red", "blue") for side in ("left", "right")
 )
 

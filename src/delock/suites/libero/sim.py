@@ -38,7 +38,7 @@ class LiberoSim:
     """A LIBERO environment built from one BDDL file (soft resets: the model is built once)."""
 
     def __init__(self, bddl: str | Path, image_size: int = 128, cameras: Sequence[str] = ("third_person", "wrist"),
-                 init_qpos: Sequence[float] | None = None, fast_render: bool = True):
+                 init_qpos: Sequence[float] | None = None, fast_render: bool = True, shuffle: Sequence[str] = ()):
         bddl = Path(bddl)
         if not bddl.is_file():
             raise FileNotFoundError(f"no BDDL file at {bddl}")
@@ -46,6 +46,7 @@ class LiberoSim:
         if unknown or not cameras:
             raise ValueError(f"cameras must be a non-empty subset of {list(LIBERO_CAMERAS)}, got {list(cameras)}")
         self.bddl, self.image_size, self.cameras = bddl, int(image_size), tuple(cameras)
+        self.shuffle = tuple(shuffle)
         self.env = OffScreenRenderEnv(
             bddl_file_name=str(bddl), camera_names=[LIBERO_CAMERAS[c] for c in self.cameras],
             camera_heights=self.image_size, camera_widths=self.image_size,
@@ -56,6 +57,9 @@ class LiberoSim:
             self.inner.robots[0].init_qpos = np.asarray(init_qpos, dtype=np.float64)
         if fast_render:
             self._fast_render()
+        missing = [o for o in self.shuffle if o not in self.inner.objects_dict]
+        if missing:
+            raise ValueError(f"shuffle names objects {missing} that {bddl.name} does not have")
         self.goal = [tuple(g) for g in self.inner.parsed_problem["goal_state"]]
         self.prompt = " ".join(self.inner.parsed_problem["language_instruction"])
         self._obs: dict = {}
@@ -74,12 +78,28 @@ class LiberoSim:
     def reset(self, seed: int, settle_steps: int = 5) -> dict:
         """A new episode; objects are dropped onto the table, so a few still steps let them come to rest."""
         self.env.seed(int(seed) % 2**32)  # LIBERO's placement samplers draw from np.random
+        for robot in self.inner.robots:  # the Panda gripper's rate-limited command outlives a soft reset
+            robot.gripper.current_action = np.zeros_like(robot.gripper.current_action)
         self._obs = self.env.reset()
+        if self.shuffle:
+            self._shuffle(seed)
         hold = np.zeros(ACTION_DIM)
         hold[-1] = -1.0
         for _ in range(settle_steps):
             self._obs, _, _, _ = self.env.step(hold)
         return self.observe()
+
+    def _shuffle(self, seed: int) -> None:
+        """Permute the `shuffle` objects' start positions (each has its own region): which object starts
+        where is drawn from the seed alone, so every condition of a task sees the same first frame."""
+        sim = self.env.sim
+        joints = [self.inner.objects_dict[o].joints[0] for o in self.shuffle]
+        qpos = [np.array(sim.data.get_joint_qpos(j)) for j in joints]
+        perm = np.random.default_rng(np.random.SeedSequence([int(seed), 0x5F])).permutation(len(joints))
+        for j, k in zip(joints, perm):
+            sim.data.set_joint_qpos(j, qpos[k])
+        sim.forward()
+        self._obs = self.inner._get_observations(force_update=True)
 
     def step(self, action: np.ndarray) -> tuple[dict, bool]:
         a = np.asarray(action, dtype=np.float64)

@@ -62,7 +62,7 @@ def run_worker(conn, image_size: int, render_all: bool, fast_render: bool) -> No
                         for k in [k for k in sims if k[0] == i]:
                             sims.pop(k).close()
                         sims[key] = LiberoSim(scenes.BDDL_DIR / scene.bddl, image_size, cams, scene.init_qpos,
-                                              fast_render)
+                                              fast_render, scene.shuffle)
                     sim = sims[key]
                     obs = sim.reset(seed)
                     labels = dict(scenes.LABELS, _plates=scenes.PLATE_LABELS.get(task, {}))
