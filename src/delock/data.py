@@ -103,7 +103,8 @@ class DemoDataset:
         """A batch of (observation, prompt, action chunk) at uniformly random frames.
 
         Chunks running past their episode's end are padded with its final "hold still" action
-        (delta: zero motion with the final grip; absolute: the last waypoint); `action_is_pad`
+        (delta: zero motion with the final grip; absolute: the last waypoint, LIBERO's rotation
+        delta zeroed); `action_is_pad`
         marks those steps.
         """
         if batch_size < 1 or horizon < 1:
@@ -117,7 +118,9 @@ class DemoDataset:
         chunk = acts[np.minimum(idx, last[:, None])].copy()
         hold = acts[last].copy()
         if action_repr == "delta":
-            hold[:, :2] = 0.0
+            hold[:, :-1] = 0.0  # zero motion, the final grip (tabletop: dx, dy; LIBERO: position + rotation)
+        elif self.meta.get("suite") == "libero":
+            hold[:, 3:6] = 0.0  # LIBERO absolute: the position target stays, its rotation part is a delta
         chunk[pad] = np.broadcast_to(hold[:, None, :], chunk.shape)[pad]
         return {
             "images": {c: im[f] for c, im in self.images.items()},

@@ -297,13 +297,15 @@ def _print_results(task: str, results: Sequence[ConditionResult]) -> None:
         print(f"{task} {r.condition:<16} {r.summary():<22} acted on {r.acted_on}{locked}")
 
 
-def evaluate_all_tasks(model, action_repr: str, cfg: EvalConfig, tasks: Sequence[str] | None = None) -> list[ConditionResult]:
-    """A model with no post-training (e.g. the generalist) on every condition of every task."""
+def evaluate_all_tasks(model, action_repr: str, cfg: EvalConfig, tasks: Sequence[str] | None = None,
+                       suite: str = "tabletop") -> list[ConditionResult]:
+    """A model with no post-training (e.g. the generalist) on every condition of every task of a suite."""
+    from delock.suites.registry import suite_tasks
     from delock.suites.spec import TASKS
 
     out: list[ConditionResult] = []
-    for task in tasks or list(TASKS):
-        meta = {"task": task, "negative_prompts": [TASKS[task].train_prompt], "action_repr": action_repr}
+    for task in tasks or list(suite_tasks(suite)):
+        meta = {"task": task, "negative_prompts": [TASKS[task].train_prompt], "action_repr": action_repr, "suite": suite}
         out += evaluate_policy(model, meta, cfg)
     return out
 

@@ -38,7 +38,7 @@ class PosttrainConfig:
 
     task: str = "T6"
     recipe: str = "delock"
-    suite: str = "tabletop"
+    suite: str = "tabletop"        # tabletop or libero (LIBERO needs --base: no LIBERO generalist is shipped)
     base: Path = GENERALIST
     out: Path | None = None        # default: runs/<task>-<recipe>-s<seed>
     demos: int = 100
@@ -51,6 +51,7 @@ class PosttrainConfig:
     seed: int = 0
     threads: int = 1
     resume: bool = True
+    sim_workers: int = 2           # simulator processes (LIBERO only)
 
     def run_dir(self) -> Path:
         return self.out or Path("runs") / f"{self.task}-{self.recipe}-s{self.seed}"
@@ -66,14 +67,35 @@ def base_metadata(base: Path) -> dict:
 
 
 def task_datasets(recipe: Recipe, task: str, demos: int, seed: int, suite_config) -> list:
-    """The post-training data: the trained prompt only, or (reference) every condition of the scene."""
-    from delock.data import generate_demos
+    """The post-training data: the trained prompt only, or (reference) every condition of the scene.
+    The suite config's type picks the suite's generator (tabletop or LIBERO)."""
+    from delock.suites import registry
     from delock.suites.spec import TASKS
 
+    suite = registry.suite_of(suite_config)
     if not recipe.broad_data:
-        return [generate_demos(task, demos, seed, suite_config)]
-    return [generate_demos(task, demos, seed + 1000 * i, suite_config, condition=c)
+        return [registry.generate_demos(suite, task, demos, seed, suite_config)]
+    return [registry.generate_demos(suite, task, demos, seed + 1000 * i, suite_config, condition=c)
             for i, c in enumerate(TASKS[task].conditions())]
+
+
+def check_base(suite: str, base_path: Path | None) -> None:
+    """Only the tabletop suite has a shipped generalist; other suites need one passed as --base."""
+    if suite != "tabletop" and (base_path is None or Path(base_path) == GENERALIST):
+        raise ValueError(f"no {suite} generalist is shipped (the bundled one is the tabletop suite's): "
+                         f"pre-train one with `delock pretrain --suite {suite}` and pass its model/ as --base")
+
+
+def suite_config_for(suite: str, base: TinyVLA, base_meta: dict, base_path: Path, sim_workers: int = 2):
+    """The suite config a post-training run of `base` uses; a clear error if the base is not of that suite."""
+    from delock.suites import registry
+
+    made_for = base_meta.get("suite", "tabletop")
+    if made_for != suite:
+        raise ValueError(f"the base {base_path} was pre-trained on the {made_for} suite, not {suite}")
+    action_repr = base_meta.get("action_repr", "absolute")
+    extra = {"workers": sim_workers} if suite == "libero" else {}
+    return registry.suite_config(suite, image_size=base.cfg.image_size, action_repr=action_repr, **extra)
 
 
 def post_train(recipe: Recipe, base: TinyVLA, datasets: list, train_cfg: TrainConfig, run_dir: Path,
@@ -112,21 +134,21 @@ def post_train(recipe: Recipe, base: TinyVLA, datasets: list, train_cfg: TrainCo
 
 
 def run(cfg: PosttrainConfig) -> Path:
+    from delock.suites.registry import suite_tasks
     from delock.suites.spec import TASKS
-    from delock.suites.tabletop import SuiteConfig
 
     torch.set_num_threads(cfg.threads)
-    if cfg.suite != "tabletop":
-        raise ValueError(f"suite {cfg.suite!r} is not available here; the embedded suite is 'tabletop'")
-    if cfg.task not in TASKS:
-        raise ValueError(f"unknown task {cfg.task!r}; choose from {sorted(TASKS)}")
+    tasks = suite_tasks(cfg.suite)
+    if cfg.task not in tasks:
+        raise ValueError(f"unknown task {cfg.task!r} for the {cfg.suite} suite; choose from {sorted(tasks)}")
     recipe = get_recipe(cfg.recipe)
+    check_base(cfg.suite, cfg.base)
     if not (Path(cfg.base) / "config.json").exists():
         raise CheckpointError(f"no generalist checkpoint at {cfg.base}")
     base = load_policy(cfg.base)
     bmeta = base_metadata(cfg.base)
     action_repr = bmeta.get("action_repr", "absolute")
-    suite_config = SuiteConfig(image_size=base.cfg.image_size, action_repr=action_repr)
+    suite_config = suite_config_for(cfg.suite, base, bmeta, cfg.base, cfg.sim_workers)
     spec = TASKS[cfg.task]
     train_cfg = TrainConfig(steps=cfg.steps, batch_size=cfg.batch_size, lr=cfg.lr, seed=cfg.seed,
                             anchor_lambda=cfg.lam if recipe.vision == "anchored" else 0.0,

@@ -1,5 +1,8 @@
 """Pre-train the embedded generalist on the suite's broad distribution: `delock pretrain`.
 
+`--suite tabletop` (default) or `--suite libero`: the demos come from the suite's own generator
+(source "pretrain") and the model is sized from them (state, action, image size, cameras).
+
 Writes <out>/model (config.json + model.safetensors + metadata.json), the trainer's
 metrics.jsonl and loss.png, and the demo data's manifest. The shipped checkpoint in
 delock/assets/generalist was produced by this command (see docs/model_card.md).
@@ -25,7 +28,7 @@ from delock.train import TrainConfig, plot_loss_curve, train
 class PretrainConfig:
     """Pre-train the tiny generalist VLA."""
 
-    suite: Literal["tabletop"] = "tabletop"
+    suite: Literal["tabletop", "libero"] = "tabletop"
     episodes: int = 4000
     data_seed: int = 0
     steps: int = 36000
@@ -37,6 +40,8 @@ class PretrainConfig:
     out: Path = Path("runs/generalist")
     seed: int = 0
     threads: int = 1
+    image_size: int = 64           # camera images, square (the suite's renderer)
+    sim_workers: int = 2           # simulator processes (LIBERO only)
 
 
 def vocabulary(prompts) -> tuple[str, ...]:
@@ -61,21 +66,27 @@ def machine() -> str:
     return f"{cpu}, {torch.get_num_threads()} torch thread(s), torch {torch.__version__}"
 
 
+def data_shapes(data) -> dict:
+    """The model's input/output sizes as the demo data have them (so each suite sizes its own model)."""
+    cams = tuple(data.images)
+    return {"cameras": cams, "image_size": int(data.images[cams[0]].shape[1]),
+            "state_dim": int(data.state.shape[1]), "action_dim": int(data.actions_delta.shape[1])}
+
+
 def run(cfg: PretrainConfig) -> Path:
-    from delock.data import generate_demos
-    from delock.suites.tabletop import SuiteConfig
+    from delock.suites import registry
 
     torch.set_num_threads(cfg.threads)
     torch.manual_seed(cfg.seed)
     t0 = time.time()
-    suite_config = SuiteConfig(action_repr=cfg.action_repr)
-    print(f"generating {cfg.episodes} pre-training episodes (seed {cfg.data_seed}) ...")
-    data = generate_demos("pretrain", cfg.episodes, cfg.data_seed, suite_config)
+    extra = {"workers": cfg.sim_workers} if cfg.suite == "libero" else {}
+    suite_config = registry.suite_config(cfg.suite, image_size=cfg.image_size, action_repr=cfg.action_repr, **extra)
+    print(f"generating {cfg.episodes} {cfg.suite} pre-training episodes (seed {cfg.data_seed}) ...")
+    data = registry.generate_demos(cfg.suite, "pretrain", cfg.episodes, cfg.data_seed, suite_config)
     t_data = time.time() - t0
     print(f"  {data.num_frames} frames in {t_data:.0f}s")
     words = vocabulary(data.prompts)
-    model_cfg = TinyVLAConfig.preset(cfg.size, words=words, image_size=suite_config.image_size,
-                                     state_dim=int(data.state.shape[1]))
+    model_cfg = TinyVLAConfig.preset(cfg.size, words=words, **data_shapes(data))
     model = TinyVLA(model_cfg)
     train_cfg = TrainConfig(steps=cfg.steps, batch_size=cfg.batch_size, lr=cfg.lr, warmup_steps=cfg.warmup_steps,
                             seed=cfg.seed, log_every=50, checkpoint_every=1000, schedule="cosine")

@@ -82,6 +82,9 @@ def write_report(out: Path, cfg, wall_seconds: float | None = None) -> str:
     jobs = load_jobs(out)
     cells = collect(jobs)
     label = "QUICK (reduced: fewer tasks, recipes, steps and trials; not the headline numbers)" if cfg.quick else "full"
+    suite = getattr(cfg, "suite", "tabletop")
+    if suite != "tabletop":  # the tables of another suite say so in their title
+        label += f", {suite} suite"
     header = (f"# delock reproduce — {label}\n\n"
               f"date {time.strftime('%Y-%m-%d')}, {cfg.seeds} training seed(s), {cfg.trials} test trials per condition, "
               f"{cfg.steps} post-training steps, λ = {cfg.lam:g}"

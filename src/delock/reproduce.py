@@ -49,12 +49,17 @@ class ReproduceConfig:
     out: Path | None = None        # default: results/<date>[-quick]
     base: Path | None = None       # default: the shipped generalist
     report_only: bool = False
-    analysis: bool = True          # attention (T3), counterfactual (T7), lock-in meter, probes
+    analysis: bool = True          # attention (T3), counterfactual (T7), lock-in meter, probes (tabletop only)
+    suite: str = "tabletop"        # tabletop or libero (LIBERO: T1, T2, T5, T6; needs --base)
+    sim_workers: int = 1           # simulator processes per job (LIBERO only; jobs already run in parallel)
 
     def resolved(self) -> "ReproduceConfig":
-        from delock.posttrain import DEFAULT_LAMBDA, GENERALIST, POSTTRAIN_STEPS
+        from delock.posttrain import DEFAULT_LAMBDA, GENERALIST, POSTTRAIN_STEPS, check_base
+        from delock.suites.registry import suite_tasks
 
         q = self.quick
+        if self.suite != "tabletop":
+            return self._resolved_other_suite(check_base, suite_tasks)
         return dataclasses.replace(
             self,
             tasks=self.tasks or (QUICK_TASKS if q else ALL_TASKS),
@@ -68,6 +73,23 @@ class ReproduceConfig:
             out=self.out or Path("results") / (time.strftime("%Y-%m-%d") + ("-quick" if q else "")),
             base=self.base or GENERALIST,
         )
+
+    def _resolved_other_suite(self, check_base, suite_tasks) -> "ReproduceConfig":
+        """The same defaults on another suite's tasks; its generalist must be given (--base), and the
+        analysis (tabletop tasks T3/T7 and probes) is skipped."""
+        check_base(self.suite, self.base)
+        have = suite_tasks(self.suite)
+        named_lam = self.lam_tasks if self.lam_tasks != ReproduceConfig.lam_tasks else ()
+        for t in (*self.tasks, *named_lam):
+            if t not in have:
+                raise ValueError(f"task {t!r} is not in the {self.suite} suite ({list(have)})")
+        lam_tasks = tuple(t for t in self.lam_tasks if t in have)
+        # QUICK_TASKS (T2, T6) exist in every suite; the full run is every task of the suite.
+        resolved = dataclasses.replace(self, suite="tabletop", tasks=self.tasks or (() if self.quick else have),
+                                       lam_tasks=lam_tasks, base=self.base).resolved()
+        return dataclasses.replace(resolved, suite=self.suite, analysis=False,
+                                   out=self.out or Path("results") / (time.strftime("%Y-%m-%d") + f"-{self.suite}"
+                                                                     + ("-quick" if self.quick else "")))
 
     def shard_index(self) -> tuple[int, int]:
         try:
@@ -109,7 +131,7 @@ def run_job(job: Job, cfg: ReproduceConfig) -> dict:
     from delock.backends.tiny import TinyVLA
     from delock.evaluate import EvalConfig, evaluate_policy, novel_conditions, pick_best, sweep_guidance
     from delock.merge import interpolate_state_dicts
-    from delock.posttrain import base_metadata, load_policy, post_train, task_datasets
+    from delock.posttrain import base_metadata, load_policy, post_train, suite_config_for, task_datasets
     from delock.recipes import get_recipe
     from delock.suites.spec import TASKS
     from delock.suites.tabletop import SuiteConfig
@@ -120,7 +142,10 @@ def run_job(job: Job, cfg: ReproduceConfig) -> dict:
     recipe = get_recipe(job.recipe)
     base = load_policy(cfg.base)
     action_repr = base_metadata(cfg.base).get("action_repr", "absolute")
-    suite = SuiteConfig(image_size=base.cfg.image_size, action_repr=action_repr)
+    if cfg.suite == "tabletop":
+        suite = SuiteConfig(image_size=base.cfg.image_size, action_repr=action_repr)
+    else:  # the suite's config from the base (checks the base was pre-trained on this suite)
+        suite = suite_config_for(cfg.suite, base, base_metadata(cfg.base), cfg.base, cfg.sim_workers)
     spec = TASKS[job.task]
     run_dir = Path(cfg.out) / "runs" / job.name
     train_cfg = TrainConfig(steps=cfg.steps, batch_size=32, lr=1e-3, seed=job.seed,
@@ -129,7 +154,8 @@ def run_job(job: Job, cfg: ReproduceConfig) -> dict:
     # Demo data depends on the training seed too, so seeds differ in data and in optimization.
     datasets = task_datasets(recipe, job.task, cfg.demos, 1000 * job.seed, suite)
     meta = {"task": job.task, "trained_prompt": spec.train_prompt, "negative_prompts": [spec.train_prompt],
-            "base": "generalist", "demos": cfg.demos, "data_seed": 1000 * job.seed, "suite": "tabletop"}
+            "base": "generalist" if cfg.suite == "tabletop" else str(cfg.base), "demos": cfg.demos,
+            "data_seed": 1000 * job.seed, "suite": cfg.suite}
     policy = post_train(recipe, base, datasets, train_cfg, run_dir, meta, action_repr, progress=False)
     meta = read_json(run_dir / "metadata.json")
     t_train = time.time() - t0
@@ -195,7 +221,7 @@ def base_results(cfg: ReproduceConfig) -> dict:
     torch.set_num_threads(1)
     action_repr = base_metadata(cfg.base).get("action_repr", "absolute")
     results = evaluate_all_tasks(load_policy(cfg.base), action_repr, EvalConfig(trials=cfg.trials, split="test"),
-                                 tasks=cfg.tasks)
+                                 tasks=cfg.tasks, suite=cfg.suite)
     out = {"job": {"recipe": "pretrained", "task": "all", "seed": 0}, "conditions": [r.to_dict() for r in results]}
     atomic_write_json(path, out)
     return out

@@ -20,6 +20,19 @@ def _check(name: str) -> None:
             raise ImportError("the LIBERO suite needs the libero extra: pip install 'delock[libero]' (make setup-libero)")
 
 
+def suite_tasks(name: str) -> tuple[str, ...]:
+    """The task ids a suite has (tabletop: T1..T8, libero: T1, T2, T5, T6). Needs no simulator."""
+    if name not in SUITES:
+        raise ValueError(f"unknown suite {name!r}; expected one of {list(SUITES)}")
+    if name == "libero":
+        from delock.suites.libero.scenes import TASK_IDS
+
+        return TASK_IDS
+    from delock.suites.spec import TASKS
+
+    return tuple(TASKS)
+
+
 def suite_config(name: str, **kwargs):
     """The suite's frozen config (tabletop: SuiteConfig, libero: LiberoConfig) from shared fields."""
     _check(name)
