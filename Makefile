@@ -43,7 +43,7 @@ setup-libero:
 	$(LIBERO_VENV)/bin/pip install -q -e ".[dev,libero]"
 
 test-libero:
-	MUJOCO_GL=egl $(LIBERO_VENV)/bin/python -m pytest -q tests/test_libero_scenes.py tests/test_libero_sim.py
+	MUJOCO_GL=egl $(LIBERO_VENV)/bin/python -m pytest -q tests/test_libero_scenes.py tests/test_libero_sim.py tests/test_libero_pipeline.py
 
 test:
 	$(BIN)/python -m pytest -q -n 2

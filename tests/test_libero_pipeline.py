@@ -54,3 +54,15 @@ def test_posttrain_on_libero_refuses_the_tabletop_generalist(tmp_path):
         main(["posttrain", "--suite", "libero", "--task", "T6", "--out", str(tmp_path / "r")])
     with pytest.raises(ValueError, match="not in the libero suite|for the libero suite"):
         main(["posttrain", "--suite", "libero", "--task", "T3", "--out", str(tmp_path / "r")])
+
+
+def test_reproduce_on_libero_tiny(generalist, tmp_path):
+    out = tmp_path / "repro"
+    main(["reproduce", "--suite", "libero", "--quick", "--tasks", "T6", "--recipes", "delock", "--base", str(generalist),
+          "--demos", "2", "--steps", "2", "--trials", "1", "--val-trials", "1", "--guidance-scales", "2.0",
+          "--workers", "1", "--out", str(out)])
+    job = json.loads((out / "jobs" / "T6-delock-s0.json").read_text())
+    assert job["selection"]["guidance_sweep"].keys() == {"2"}  # CPG's w chosen on validation seeds
+    assert {c["condition"] for c in job["conditions"]} == {"in_distribution", "novel_right"}
+    assert json.loads((out / "runs" / "T6-delock-s0" / "metadata.json").read_text())["suite"] == "libero"
+    assert "libero suite" in (out / "tables.md").read_text()
