@@ -49,13 +49,6 @@ def test_posttrain_then_eval_on_libero(generalist, tmp_path):
     assert all(c["trials"] == 1 and c["per_trial"][0]["steps"] >= 1 for c in report["conditions"])
 
 
-def test_posttrain_on_libero_refuses_the_tabletop_generalist(tmp_path):
-    with pytest.raises(ValueError, match="no libero generalist is shipped"):
-        main(["posttrain", "--suite", "libero", "--task", "T6", "--out", str(tmp_path / "r")])
-    with pytest.raises(ValueError, match="not in the libero suite|for the libero suite"):
-        main(["posttrain", "--suite", "libero", "--task", "T3", "--out", str(tmp_path / "r")])
-
-
 def test_reproduce_on_libero_tiny(generalist, tmp_path):
     out = tmp_path / "repro"
     main(["reproduce", "--suite", "libero", "--quick", "--tasks", "T6", "--recipes", "delock", "--base", str(generalist),

@@ -70,3 +70,21 @@ def test_tabletop_stays_the_default():
     cfg = registry.suite_config("tabletop", image_size=64)
     assert isinstance(cfg, SuiteConfig) and registry.suite_of(cfg) == "tabletop"
     assert isinstance(registry.make_env("T2", 2, cfg), TabletopEnv)
+
+
+def test_libero_training_commands_need_a_libero_generalist(tmp_path):
+    """No LIBERO generalist is shipped: posttrain / reproduce on LIBERO say so before any simulator starts."""
+    from delock.cli import main
+    from delock.reproduce import ReproduceConfig
+
+    with pytest.raises(ValueError, match="no libero generalist is shipped.*--base"):
+        main(["posttrain", "--suite", "libero", "--task", "T6", "--out", str(tmp_path / "r")])
+    with pytest.raises(ValueError, match="unknown task 'T3' for the libero suite"):
+        main(["posttrain", "--suite", "libero", "--task", "T3", "--out", str(tmp_path / "r")])
+    with pytest.raises(ValueError, match="no libero generalist is shipped"):
+        ReproduceConfig(suite="libero", quick=True).resolved()
+    with pytest.raises(ValueError, match="'T7' is not in the libero suite"):
+        ReproduceConfig(suite="libero", base=tmp_path, tasks=("T7",)).resolved()
+    r = ReproduceConfig(suite="libero", base=tmp_path).resolved()
+    assert r.tasks == scenes.TASK_IDS and r.lam_tasks == ("T2", "T6") and not r.analysis
+    assert registry.suite_tasks("libero") == scenes.TASK_IDS
