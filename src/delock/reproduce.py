@@ -77,8 +77,8 @@ class ReproduceConfig:
     def _resolved_other_suite(self, check_base, suite_tasks) -> "ReproduceConfig":
         """The same defaults on another suite's tasks; its generalist must be given (--base), and the
         analysis (tabletop tasks T3/T7 and probes) is skipped."""
+        have = suite_tasks(self.suite)  # first: an unknown suite name is the clearer error
         check_base(self.suite, self.base)
-        have = suite_tasks(self.suite)
         named_lam = self.lam_tasks if self.lam_tasks != ReproduceConfig.lam_tasks else ()
         for t in (*self.tasks, *named_lam):
             if t not in have:
