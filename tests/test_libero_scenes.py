@@ -88,3 +88,25 @@ def test_libero_training_commands_need_a_libero_generalist(tmp_path):
     r = ReproduceConfig(suite="libero", base=tmp_path).resolved()
     assert r.tasks == scenes.TASK_IDS and r.lam_tasks == ("T2", "T6") and not r.analysis
     assert registry.suite_tasks("libero") == scenes.TASK_IDS
+
+
+def test_libero_chunks_past_the_episode_end_hold_still():
+    """Padding of 7-d OSC_POSE chunks: delta holds with zero motion (position and rotation) and the
+    last grip; absolute keeps the last position target with a zero rotation delta."""
+    import numpy as np
+
+    from delock.data import DemoDataset
+
+    f = 3
+    last = np.array([0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 1.0], np.float32)
+    acts = np.stack([last * 0.5, last * 0.7, last])
+    img = {c: np.zeros((f, 16, 16, 3), np.uint8) for c in spec.CAMERAS}
+    ds = DemoDataset(images=img, image_masks={c: np.ones(f, bool) for c in spec.CAMERAS},
+                     state=np.zeros((f, 8), np.float32), actions_delta=acts, actions_absolute=acts.copy(),
+                     episode_index=np.zeros(f, np.int32), frame_index=np.arange(f, dtype=np.int32),
+                     episodes=[{"prompt": "put mug on left plate", "length": f}], meta={"suite": "libero"})
+    rng = np.random.default_rng(0)
+    for repr_, hold in (("delta", [0, 0, 0, 0, 0, 0, 1.0]), ("absolute", [0.1, 0.2, 0.3, 0, 0, 0, 1.0])):
+        b = ds.sample_batch(rng, 8, horizon=5, action_repr=repr_)
+        assert b["action_is_pad"].any()
+        np.testing.assert_allclose(b["actions"][b["action_is_pad"]], np.broadcast_to(hold, (b["action_is_pad"].sum(), 7)))
