@@ -80,7 +80,8 @@ def lockin_table(cells: dict) -> str:
 def write_report(out: Path, cfg, wall_seconds: float | None = None) -> str:
     out = Path(out)
     jobs = load_jobs(out)
-    cells = collect(jobs)
+    # Only the run's tasks: a narrowed, resumed run keeps the generalist's results of every task.
+    cells = {k: v for k, v in collect(jobs).items() if k[1] in cfg.tasks}
     label = "QUICK (reduced: fewer tasks, recipes, steps and trials; not the headline numbers)" if cfg.quick else "full"
     suite = getattr(cfg, "suite", "tabletop")
     if suite != "tabletop":  # the tables of another suite say so in their title
