@@ -1,5 +1,6 @@
 """End to end on the debug model: every recipe post-trains, evaluates, and the report is complete."""
 
+import dataclasses
 import json
 
 import pytest
@@ -58,3 +59,15 @@ def test_reproduce_writes_complete_tables(generalist, tmp_path):
     assert (out / "jobs" / "T6-sft-s0.json").stat().st_mtime_ns == before
     # the resumed run reports the finished jobs' own time, not only its own (near-zero) wall time
     assert f"job time {job_minutes:.1f} min" in (out / "tables.md").read_text()
+
+
+def test_generalist_row_covers_a_widened_run(generalist, tmp_path):
+    from delock.reproduce import base_results
+
+    cfg = ReproduceConfig(tasks=("T6",), recipes=("sft",), trials=1, out=tmp_path / "res", base=generalist).resolved()
+    first = base_results(cfg)
+    assert {c["task"] for c in first["conditions"]} == {"T6"}
+    wider = base_results(dataclasses.replace(cfg, tasks=("T6", "T5")))
+    assert {c["task"] for c in wider["conditions"]} == {"T5", "T6"}
+    # the finished task is kept as it was, not evaluated again
+    assert [c for c in wider["conditions"] if c["task"] == "T6"] == first["conditions"]

@@ -216,13 +216,17 @@ def base_results(cfg: ReproduceConfig) -> dict:
     from delock.posttrain import base_metadata, load_policy
 
     path = Path(cfg.out) / "jobs" / "generalist.json"
-    if path.exists():
+    done = read_json(path)["conditions"] if path.exists() else []
+    # A run widened to more tasks evaluates only the tasks its earlier invocations did not.
+    missing = [t for t in cfg.tasks if t not in {c["task"] for c in done}]
+    if not missing:
         return read_json(path)
     torch.set_num_threads(1)
     action_repr = base_metadata(cfg.base).get("action_repr", "absolute")
     results = evaluate_all_tasks(load_policy(cfg.base), action_repr, EvalConfig(trials=cfg.trials, split="test"),
-                                 tasks=cfg.tasks, suite=cfg.suite)
-    out = {"job": {"recipe": "pretrained", "task": "all", "seed": 0}, "conditions": [r.to_dict() for r in results]}
+                                 tasks=missing, suite=cfg.suite)
+    out = {"job": {"recipe": "pretrained", "task": "all", "seed": 0},
+           "conditions": done + [r.to_dict() for r in results]}
     atomic_write_json(path, out)
     return out
 
