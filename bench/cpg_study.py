@@ -53,10 +53,9 @@ def study(run_dir: Path, trials: int) -> dict:
 
 
 def plot(studies: list[dict], path: Path) -> None:
-    import matplotlib
+    from delock.analysis.plots import pyplot
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     done = [s for s in studies if "sweep" in s]
     if not done:

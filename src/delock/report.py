@@ -13,6 +13,7 @@ import time
 from collections import defaultdict
 from pathlib import Path
 
+from delock.analysis.plots import pyplot
 from delock.checkpoint import atomic_write_bytes, atomic_write_json
 
 RECIPE_ORDER = ("pretrained", "sft", "retain", "spatial_forcing", "generalist_reference", "no_vis_anchor",
@@ -122,17 +123,13 @@ def plot_lambda_sweep(out: Path, path: Path) -> None:
         raise ValueError("no λ sweep")
     data = json.loads(sweep.read_text())
     lams = sorted(float(k) for k in data["scores"])
-    plt = _plt()
+    plt = pyplot()
     fig, ax = plt.subplots(figsize=(5, 3.5))
     ax.semilogx(lams, [data["scores"][f"{x:g}"] for x in lams], marker="o")
     ax.axvline(data["chosen"], color="gray", linestyle="--", label=f"chosen λ = {data['chosen']:g}")
     ax.set_xlabel("anchor λ (summed penalty)")
     ax.set_ylabel(f"validation success ({', '.join(data['tasks'])})")
-    ax.set_ylim(-0.02, 1.02)
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    _save_rate_plot(fig, ax, path, legend_size=8)
     plt.close(fig)
 
 
@@ -158,13 +155,13 @@ def selection_table(jobs: list[dict]) -> str:
     return "\n".join(lines)
 
 
-def _plt():
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
+def _save_rate_plot(fig, ax, path: Path, legend_size: int) -> None:
+    """The shared finish of the success-rate line plots: [0, 1] axis, grid, legend, PNG."""
+    ax.set_ylim(-0.02, 1.02)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=legend_size)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
 
 
 def plot_success_bars(cells: dict, path: Path) -> None:
@@ -173,7 +170,7 @@ def plot_success_bars(cells: dict, path: Path) -> None:
     recipes = [r for r in RECIPE_ORDER if any(k[0] == r for k in cells)]
     if not cols or not recipes:
         raise ValueError("no cells to plot")
-    plt = _plt()
+    plt = pyplot()
     import numpy as np
 
     fig, ax = plt.subplots(figsize=(min(20, max(8, 0.12 * len(cols) * len(recipes))), 4.5))
@@ -208,7 +205,7 @@ def plot_guidance_sweep(jobs: list[dict], path: Path) -> None:
             series[(job["job"]["task"], job["job"]["recipe"])].append(sweep)
     if not series:
         raise ValueError("no guidance sweeps")
-    plt = _plt()
+    plt = pyplot()
     fig, ax = plt.subplots(figsize=(6, 4))
     for (task, recipe), sweeps in sorted(series.items()):
         ws = sorted(float(k) for k in sweeps[0])
@@ -216,9 +213,5 @@ def plot_guidance_sweep(jobs: list[dict], path: Path) -> None:
         ax.plot(ws, ys, marker="o", label=f"{task} {recipe}")
     ax.set_xlabel("CPG scale w (1 = plain sampling with the new prompt)")
     ax.set_ylabel("validation success, novel prompts")
-    ax.set_ylim(-0.02, 1.02)
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=7)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    _save_rate_plot(fig, ax, path, legend_size=7)
     plt.close(fig)
