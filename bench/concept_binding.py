@@ -9,6 +9,7 @@ ignores it spreads its choice over the candidates ("acted on").
     python bench/concept_binding.py --steps 5000 --set prefix_depth=4      # a deeper prefix
     python bench/concept_binding.py --steps 5000 --set stem_channels=16,48 # 8x8 tokens per camera
     python bench/concept_binding.py --steps 4000 --lr 5e-4 --init src/delock/assets/generalist
+    python bench/concept_binding.py --steps 5000 --grounding 1.0           # + the grounding loss
 
 --init continues from a checkpoint (the shipped generalist: does more concept-only training
 bind the words it already has?). One seed; 20 trials per prompt.
@@ -28,7 +29,7 @@ from delock.batches import DatasetBatches
 from delock.data import generate_demos
 from delock.evaluate import EvalConfig, model_policy, run_condition
 from delock.guidance import GuidanceConfig
-from delock.pretrain import vocabulary
+from delock.pretrain import grounded_flow_loss, vocabulary
 from delock.suites.spec import TASKS
 from delock.suites.tabletop import SuiteConfig
 from delock.train import TrainConfig, train
@@ -49,6 +50,8 @@ def main() -> None:
     ap.add_argument("--lr", type=float, default=1e-3)
     ap.add_argument("--init", type=Path, default=None, help="continue from this checkpoint (default: from scratch)")
     ap.add_argument("--set", nargs="*", default=[], help="TinyVLAConfig overrides for a scratch model, key=value")
+    ap.add_argument("--grounding", type=float, default=0.0,
+                    help="weight of the prefix's grounding loss (scratch model; 0: flow loss only)")
     ap.add_argument("--episodes", type=int, default=150, help="per prompt")
     ap.add_argument("--trials", type=int, default=20)
     ap.add_argument("--out", type=Path, default=Path("runs/concept_binding"))
@@ -63,15 +66,17 @@ def main() -> None:
     if args.init is None:
         words = vocabulary([p for d in data for p in d.prompts])
         cfg = TinyVLAConfig.preset("base", words=words, image_size=suite.image_size,
-                                   state_dim=int(data[0].state.shape[1]), **dict(_override(s) for s in args.set))
+                                   state_dim=int(data[0].state.shape[1]), grounding_dim=4 if args.grounding else 0,
+                                   **dict(_override(s) for s in args.set))
         model = TinyVLA(cfg)
     else:
-        if args.set:
-            raise SystemExit("--set applies to a scratch model only")
+        if args.set or args.grounding:
+            raise SystemExit("--set and --grounding apply to a scratch model only")
         model = TinyVLA.from_pretrained(args.init).train()
     train_cfg = TrainConfig(steps=args.steps, batch_size=32, lr=args.lr, warmup_steps=200, schedule="cosine",
                             log_every=100, checkpoint_every=10**9)
-    train(model, DatasetBatches(data, action_repr="absolute", horizon=model.horizon), train_cfg, args.out)
+    loss = {"loss_fn": grounded_flow_loss(args.grounding)} if args.grounding else {}
+    train(model, DatasetBatches(data, action_repr="absolute", horizon=model.horizon), train_cfg, args.out, **loss)
     model.eval()
     t_train = time.time() - t0
     policy = model_policy(model, GuidanceConfig(1.0, ()))

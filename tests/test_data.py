@@ -32,7 +32,7 @@ def test_generated_layout(t2):
 
 def test_generation_is_deterministic(t2):
     again = generate_demos("T2", 6, seed=3)
-    assert all(np.array_equal(a, b) for a, b in zip(t2._arrays().values(), again._arrays().values()))
+    assert all(np.array_equal(a, b, equal_nan=True) for a, b in zip(t2._arrays().values(), again._arrays().values()))
     other = generate_demos("T2", 6, seed=4)
     assert not np.array_equal(t2.state[:5], other.state[:5])
 
@@ -80,7 +80,8 @@ def test_save_load_roundtrip_is_atomic(t2, tmp_path):
     assert sorted(p.name for p in path.iterdir()) == ["data.npz", "manifest.json"]
     back = DemoDataset.load(path)
     assert back.episodes == t2.episodes and back.meta == json.loads(json.dumps(t2.meta))
-    assert all(np.array_equal(a, b) for a, b in zip(t2._arrays().values(), back._arrays().values()))
+    assert list(back._arrays()) == list(t2._arrays())
+    assert all(np.array_equal(a, b, equal_nan=True) for a, b in zip(t2._arrays().values(), back._arrays().values()))
     with pytest.raises(FileExistsError):
         t2.save(path)
     t2.save(path, overwrite=True)
@@ -136,3 +137,27 @@ def test_generate_config_and_cli(tmp_path, monkeypatch, capsys):
     cli.main(["suite", "show", "T5", "--out", "t5.png", "--seeds", "2"])
     assert (tmp_path / "t5.png").stat().st_size > 0 and (tmp_path / "t5.gif").stat().st_size > 0
     assert "wrote t5.gif" in capsys.readouterr().out
+
+
+def test_grounding_labels_say_where_the_prompted_things_are(t2):
+    """Frame 0: the prompted mug's and the plate's positions; the mug's label is NaN once it is held."""
+    env = TabletopEnv("T2", 6)
+    env.reset([e["seed"] for e in t2.episodes])
+    first = t2.grounding[t2.episode_start]
+    for i, sc in enumerate(env.scenes):
+        np.testing.assert_allclose(first[i, :2], sc.objects[sc.goal.obj].pos, atol=1e-6)
+        np.testing.assert_allclose(first[i, 2:], sc.fixtures[sc.goal.target].pos, atol=1e-6)
+    assert t2.grounding.shape == (t2.num_frames, 4) and t2.grounding.dtype == np.float32
+    carrying = t2.state[:, 2] == 0.0  # aperture 0: closed on something (the expert grasps only the goal)
+    assert carrying.any() and np.isnan(t2.grounding[carrying, :2]).all()
+    assert not np.isnan(t2.grounding[~carrying]).any() and not np.isnan(t2.grounding[:, 2:]).any()
+    batch = t2.sample_batch(np.random.default_rng(0), 5)
+    assert batch["grounding"].shape == (5, 4)
+
+
+def test_datasets_without_grounding_still_load_and_sample(t2, tmp_path):
+    import dataclasses
+
+    bare = dataclasses.replace(t2, grounding=None)
+    back = DemoDataset.load(bare.save(tmp_path / "bare"))
+    assert back.grounding is None and "grounding" not in back.sample_batch(np.random.default_rng(0), 3)

@@ -71,3 +71,23 @@ def test_generalist_row_covers_a_widened_run(generalist, tmp_path):
     assert {c["task"] for c in wider["conditions"]} == {"T5", "T6"}
     # the finished task is kept as it was, not evaluated again
     assert [c for c in wider["conditions"] if c["task"] == "T6"] == first["conditions"]
+
+
+def test_pretrain_on_tabletop_trains_the_grounding_head(tmp_path):
+    """`delock pretrain` end to end on the debug size: grounding head built, its loss logged; weight 0 drops it."""
+    from delock.cli import main
+
+    main(["pretrain", "--episodes", "4", "--steps", "4", "--batch-size", "4", "--warmup-steps", "1",
+          "--size", "debug", "--out", str(tmp_path / "g")])
+    model = TinyVLA.from_pretrained(tmp_path / "g" / "model")
+    assert model.cfg.grounding_dim == 4 and hasattr(model.prefix, "grounding_head")
+    rows = [json.loads(line) for line in (tmp_path / "g" / "metrics.jsonl").read_text().splitlines()]
+    assert rows and all(r["grounding_loss"] >= 0 and r["flow_loss"] > 0 for r in rows)
+    assert json.loads((tmp_path / "g" / "model" / "metadata.json").read_text())["pretrain"]["grounding_weight"] == 5.0
+    main(["pretrain", "--episodes", "4", "--steps", "2", "--batch-size", "4", "--warmup-steps", "1",
+          "--size", "debug", "--grounding-weight", "0", "--out", str(tmp_path / "plain")])
+    assert TinyVLA.from_pretrained(tmp_path / "plain" / "model").cfg.grounding_dim == 0
+    from delock.pretrain import PretrainConfig
+
+    with pytest.raises(ValueError, match="grounding_weight"):
+        PretrainConfig(grounding_weight=-1.0)

@@ -151,3 +151,37 @@ def test_checkpoint_round_trip_and_corruption(model, tmp_path):
         TinyVLA.from_pretrained(tmp_path / "ck")
     with pytest.raises(CheckpointError):
         TinyVLA.from_pretrained(tmp_path / "nothing")
+
+
+def test_grounding_head_loss_skips_unlabelled_coordinates_and_trains_the_prefix():
+    torch.manual_seed(0)
+    m = TinyVLA(TinyVLAConfig.preset("debug", words=WORDS, grounding_dim=4))
+    obs = make_obs(m.cfg, 3)
+    labels = torch.tensor([[0.1, 0.2, 0.3, 0.4], [float("nan"), float("nan"), -0.5, 0.5], [0.0, 0.0, 0.0, 0.0]])
+    batch = TrainBatch(obs, (NOVEL,) * 3, torch.randn(3, 10, 3), grounding=labels)
+    flow, ground = m(batch, torch.Generator().manual_seed(0), with_grounding=True)
+    assert flow.shape == ground.shape == (3,)
+    # The same flow loss as the plain forward (same generator draws).
+    torch.testing.assert_close(flow, m(batch, torch.Generator().manual_seed(0)))
+    tokens, mask, _ = m.prefix_tokens(m.encode_images(obs), [NOVEL] * 3, obs.state)
+    pred = m.ground(tokens, mask)
+    torch.testing.assert_close(ground[1], (pred[1, 2:] - labels[1, 2:]).pow(2).mean())  # NaN coords left out
+    torch.testing.assert_close(ground[0], (pred[0] - labels[0]).pow(2).mean())
+    ground.sum().backward()
+    assert m.prefix.blocks[0].attn.q_proj.weight.grad.abs().sum() > 0
+    assert m.vision.stem[0].weight.grad.abs().sum() > 0
+    assert m.expert.action_out.weight.grad is None  # the head does not touch the expert
+
+
+def test_grounding_bad_input_is_a_clear_error(model):
+    obs = make_obs(model.cfg, 2)
+    batch = TrainBatch(obs, (NOVEL,) * 2, torch.randn(2, 10, 3), grounding=torch.zeros(2, 4))
+    with pytest.raises(ValueError, match="no grounding head"):
+        model(batch, with_grounding=True)
+    m = TinyVLA(TinyVLAConfig.preset("debug", words=WORDS, grounding_dim=4))
+    with pytest.raises(ValueError, match="no grounding labels"):
+        m(TrainBatch(obs, (NOVEL,) * 2, torch.randn(2, 10, 3)), with_grounding=True)
+    with pytest.raises(ValueError, match="grounding labels of shape"):
+        m(TrainBatch(obs, (NOVEL,) * 2, torch.randn(2, 10, 3), grounding=torch.zeros(2, 2)), with_grounding=True)
+    with pytest.raises(ValueError, match="grounding_dim"):
+        TinyVLAConfig.preset("debug", grounding_dim=-1)

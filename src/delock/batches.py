@@ -30,6 +30,8 @@ def train_batch_from_numpy(batch: Mapping[str, Any]) -> TrainBatch:
         obs=observation_from_numpy(batch),
         prompts=tuple(batch["prompts"]),
         actions=torch.from_numpy(np.asarray(batch["actions"], dtype=np.float32)),
+        grounding=None if batch.get("grounding") is None
+        else torch.from_numpy(np.asarray(batch["grounding"], dtype=np.float32)),
     )
 
 
@@ -73,4 +75,6 @@ def _concat(parts: list[Mapping[str, Any]]) -> dict[str, Any]:
         "state": np.concatenate([p["state"] for p in parts]),
         "actions": np.concatenate([p["actions"] for p in parts]),
         "prompts": [q for p in parts for q in p["prompts"]],
+        # grounding labels only when every part has them (a mix with unlabelled data trains without)
+        "grounding": np.concatenate([p["grounding"] for p in parts]) if all("grounding" in p for p in parts) else None,
     }

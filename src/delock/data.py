@@ -11,6 +11,9 @@ On disk a dataset is a directory:
                       actions_delta         float32 (F, 3)       (dx, dy) / max_step, grip
                       actions_absolute      float32 (F, 3)       commanded ee x, y, grip
                       episode_index, frame_index  int32 (F,)
+                      grounding            float32 (F, 4)       optional: where the goal is now, the
+                                                               thing to grasp and where it goes (x, y
+                                                               each; privileged, for a grounding loss)
 
 Frame t holds the observation before action t; both action columns describe the same command
 (absolute = ee + delta * max_step), so a model can be trained on either. Episodes are kept only
@@ -61,12 +64,14 @@ class DemoDataset:
     frame_index: np.ndarray
     episodes: list[dict]
     meta: dict = field(default_factory=dict)
+    grounding: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         f = len(self.state)
         for name, a in [*self.images.items(), *self.image_masks.items(),
                         ("actions_delta", self.actions_delta), ("actions_absolute", self.actions_absolute),
-                        ("episode_index", self.episode_index), ("frame_index", self.frame_index)]:
+                        ("episode_index", self.episode_index), ("frame_index", self.frame_index),
+                        *([("grounding", self.grounding)] if self.grounding is not None else [])]:
             if len(a) != f:
                 raise ValueError(f"array {name!r} has {len(a)} rows, expected {f} frames")
         lengths = np.array([e["length"] for e in self.episodes], dtype=np.int64)
@@ -90,6 +95,7 @@ class DemoDataset:
     def nbytes(self) -> int:
         arrays = [*self.images.values(), *self.image_masks.values(), self.state, self.actions_delta,
                   self.actions_absolute, self.episode_index, self.frame_index]
+        arrays += [self.grounding] if self.grounding is not None else []
         return int(sum(a.nbytes for a in arrays))
 
     def actions(self, action_repr: str = "delta") -> np.ndarray:
@@ -122,7 +128,8 @@ class DemoDataset:
         elif self.meta.get("suite") == "libero":
             hold[:, 3:6] = 0.0  # LIBERO absolute: the position target stays, its rotation part is a delta
         chunk[pad] = np.broadcast_to(hold[:, None, :], chunk.shape)[pad]
-        return {
+        extra = {} if self.grounding is None else {"grounding": self.grounding[f]}
+        return extra | {
             "images": {c: im[f] for c, im in self.images.items()},
             "image_masks": {c: m[f] for c, m in self.image_masks.items()},
             "state": self.state[f],
@@ -139,6 +146,8 @@ class DemoDataset:
         out |= {f"image_masks_{c}": a for c, a in self.image_masks.items()}
         out |= {"state": self.state, "actions_delta": self.actions_delta, "actions_absolute": self.actions_absolute,
                 "episode_index": self.episode_index, "frame_index": self.frame_index}
+        if self.grounding is not None:
+            out["grounding"] = self.grounding
         return out
 
     def save(self, path: str | Path, overwrite: bool = False, compress: bool = True) -> Path:
@@ -213,13 +222,14 @@ class DemoDataset:
                 state=arrays["state"], actions_delta=arrays["actions_delta"],
                 actions_absolute=arrays["actions_absolute"], episode_index=arrays["episode_index"],
                 frame_index=arrays["frame_index"], episodes=manifest["episodes"], meta=manifest.get("meta", {}),
+                grounding=arrays.get("grounding"),
             )
         except KeyError as e:
             raise ValueError(f"dataset {path}: missing {e}") from None
 
 
 # -- generation ------------------------------------------------------------------------------------
-_FRAME_KEYS = ("state", "actions_delta", "actions_absolute")
+_FRAME_KEYS = ("state", "actions_delta", "actions_absolute")  # (F, 3) each; plus grounding (F, 4)
 
 
 class _Columns:
@@ -258,6 +268,7 @@ def _rollout_batch(env: TabletopEnv, seeds: np.ndarray, condition, rng: np.rando
         scratch |= {f"images_{c}": np.empty((horizon, n, *im.shape[1:]), np.uint8) for c, im in obs["images"].items()}
         scratch |= {f"image_masks_{c}": np.empty((horizon, n), bool) for c in obs["image_masks"]}
         scratch |= {k: np.empty((horizon, n, 3), np.float32) for k in _FRAME_KEYS}
+        scratch["grounding"] = np.empty((horizon, n, 4), np.float32)
     t = 0
     while not env.done.all():  # every live env is at step t: all episodes started together
         live = np.flatnonzero(~env.done)
@@ -269,6 +280,7 @@ def _rollout_batch(env: TabletopEnv, seeds: np.ndarray, condition, rng: np.rando
             scratch[f"image_masks_{c}"][t, live] = obs["image_masks"][c][live]
         for k, v in zip(_FRAME_KEYS, (obs["state"], delta, absolute)):
             scratch[k][t, live] = v[live]
+        scratch["grounding"][t, live] = env.goal_points()[live]
         obs, _, _, _, info = env.step(delta if env.config.action_repr == "delta" else absolute)
         t += 1
     out = []
@@ -325,7 +337,7 @@ def generate_demos(source: str, episodes: int, seed: int = 0, config: SuiteConfi
         state=cols["state"], actions_delta=cols["actions_delta"], actions_absolute=cols["actions_absolute"],
         episode_index=np.repeat(np.arange(len(metas), dtype=np.int32), lengths),
         frame_index=np.concatenate([np.arange(k, dtype=np.int32) for k in lengths]),
-        episodes=metas,
+        episodes=metas, grounding=cols["grounding"],
         meta={"suite": "tabletop", "source": source, "seed": int(seed), "condition": cond,
               "expert_failures": failed, "config": asdict(config), "state_dim": STATE_DIM, "action_dim": ACTION_DIM},
     )

@@ -79,11 +79,14 @@ class TrainBatch:
     """A behaviour-cloning batch: observations, their prompts and the expert action chunks.
 
     actions: float tensor (B, horizon, action_dim) in the model's normalized action space.
+    grounding: optional float tensor (B, G): where the prompt's goal is in the scene (tabletop:
+    the thing to grasp and where it goes, x, y each), the label of a grounding co-training loss.
     """
 
     obs: Observation
     prompts: tuple[str, ...]
     actions: Tensor
+    grounding: Tensor | None = None
 
 
 @runtime_checkable

@@ -3,6 +3,10 @@
 `--suite tabletop` (default) or `--suite libero`: the demos come from the suite's own generator
 (source "pretrain") and the model is sized from them (state, action, image size, cameras).
 
+Where the demos carry grounding labels (the tabletop suite's: where the prompt's object and
+target are), the loss adds `grounding_weight` × the prefix's grounding loss, so the prompt tokens
+must locate what the words name (see docs/model_card.md for why the flow loss alone did not).
+
 Writes <out>/model (config.json + model.safetensors + metadata.json), the trainer's
 metrics.jsonl and loss.png, and the demo data's manifest. The shipped checkpoint in
 delock/assets/generalist was produced by this command (see docs/model_card.md).
@@ -42,6 +46,11 @@ class PretrainConfig:
     threads: int = 1
     image_size: int = 64           # camera images, square (the suite's renderer)
     sim_workers: int = 2           # simulator processes (LIBERO only)
+    grounding_weight: float = 5.0  # weight of the grounding loss where the data has labels (0: flow loss only)
+
+    def __post_init__(self) -> None:
+        if self.grounding_weight < 0:
+            raise ValueError(f"grounding_weight must be >= 0, got {self.grounding_weight}")
 
 
 def vocabulary(prompts) -> tuple[str, ...]:
@@ -52,6 +61,19 @@ def vocabulary(prompts) -> tuple[str, ...]:
     for p in list(prompts) + [q for t in TASKS.values() for q in t.prompts]:
         words.update(re.findall(r"[a-z0-9'-]+", p.lower()))
     return tuple(sorted(words))
+
+
+def grounded_flow_loss(weight: float):
+    """loss_fn for the trainer: flow loss + weight · grounding loss (the prefix's localisation head)."""
+    if not weight > 0:
+        raise ValueError(f"grounding weight must be > 0, got {weight}")
+
+    def loss_fn(model, batch, generator):
+        flow, ground = model(batch, generator, with_grounding=True)
+        flow, ground = flow.mean(), ground.mean()
+        return flow + weight * ground, {"flow_loss": flow.item(), "grounding_loss": ground.item()}
+
+    return loss_fn
 
 
 def machine() -> str:
@@ -86,12 +108,18 @@ def run(cfg: PretrainConfig) -> Path:
     t_data = time.time() - t0
     print(f"  {data.num_frames} frames in {t_data:.0f}s")
     words = vocabulary(data.prompts)
-    model_cfg = TinyVLAConfig.preset(cfg.size, words=words, **data_shapes(data))
+    grounded = cfg.grounding_weight > 0 and data.grounding is not None
+    if cfg.grounding_weight > 0 and not grounded:
+        print(f"  the {cfg.suite} demos carry no grounding labels: training on the flow loss alone")
+    model_cfg = TinyVLAConfig.preset(cfg.size, words=words, **data_shapes(data),
+                                     grounding_dim=data.grounding.shape[1] if grounded else 0)
     model = TinyVLA(model_cfg)
     train_cfg = TrainConfig(steps=cfg.steps, batch_size=cfg.batch_size, lr=cfg.lr, warmup_steps=cfg.warmup_steps,
                             seed=cfg.seed, log_every=50, checkpoint_every=1000, schedule="cosine")
     out = Path(cfg.out)
-    train(model, DatasetBatches([data], action_repr=cfg.action_repr, horizon=model_cfg.horizon), train_cfg, out)
+    loss = {"loss_fn": grounded_flow_loss(cfg.grounding_weight)} if grounded else {}
+    train(model, DatasetBatches([data], action_repr=cfg.action_repr, horizon=model_cfg.horizon), train_cfg, out,
+          **loss)
     wall = time.time() - t0
     meta = {
         "kind": "generalist",

@@ -29,6 +29,9 @@ class TinyVLAConfig:
     expert_width: int = 64
     expert_depth: int = 2
     mlp_ratio: int = 2
+    # Grounding head on the prefix (pi0.5-style localisation co-training): predicts, from the prompt
+    # tokens, where the goal's things are (0 = no head). Trained in pre-training only.
+    grounding_dim: int = 0
 
     def __post_init__(self) -> None:
         if not self.cameras:
@@ -41,6 +44,8 @@ class TinyVLAConfig:
         for name in ("width", "expert_width"):
             if getattr(self, name) % self.heads:
                 raise ValueError(f"{name}={getattr(self, name)} must be divisible by heads={self.heads}")
+        if self.grounding_dim < 0:
+            raise ValueError(f"grounding_dim must be >= 0, got {self.grounding_dim}")
         for name in ("state_dim", "action_dim", "horizon", "max_prompt_len", "mlp_ratio", "prefix_depth", "expert_depth"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")

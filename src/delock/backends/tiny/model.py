@@ -7,6 +7,11 @@
     expert.*   the action expert: a transformer over the noisy action chunk with adaptive-norm
                flow-time conditioning and cross-attention to the prefix (LoRA r32).
 
+With `grounding_dim > 0` the prefix also has a grounding head (`prefix.grounding_head`): from the
+prompt tokens' outputs it predicts where the prompt's goal is in the scene. Pre-training adds its
+regression loss to the flow loss (as pi0.5 co-trains its VLM on localisation), so that the prompt
+tokens must find the object the words name; the head plays no part in acting.
+
 The prefix's keys/values for every expert layer are computed once per chunk (`build_prefix()`) and
 reused at every Euler step (`velocity()`), as OpenPI's KV cache does.
 """
@@ -173,6 +178,8 @@ class TinyVLA(nn.Module):
         self.prefix.state_proj = nn.Linear(cfg.state_dim, w)
         self.prefix.blocks = nn.ModuleList(Block(w, cfg.heads, cfg.mlp_ratio) for _ in range(cfg.prefix_depth))
         self.prefix.norm = nn.LayerNorm(w)
+        if cfg.grounding_dim:
+            self.prefix.grounding_head = nn.Sequential(nn.Linear(w, w), nn.SiLU(), nn.Linear(w, cfg.grounding_dim))
         self.expert = nn.Module()
         self.expert.action_in = nn.Linear(cfg.action_dim, ew)
         self.expert.pos = nn.Parameter(torch.randn(cfg.horizon, ew) * 0.02)
@@ -307,6 +314,38 @@ class TinyVLA(nn.Module):
     def flow_loss(self, batch: TrainBatch, generator: torch.Generator | None = None) -> Tensor:
         return self.flow_loss_and_hidden(batch, generator)[0]
 
+    def ground(self, tokens: Tensor, mask: Tensor) -> Tensor:
+        """The grounding head on the prefix output: mean over the prompt tokens -> (B, grounding_dim)."""
+        if not self.cfg.grounding_dim:
+            raise ValueError("this model has no grounding head (grounding_dim = 0)")
+        start = tokens.shape[1] - self.cfg.max_prompt_len  # image tokens, state, then the prompt
+        text, keep = tokens[:, start:], mask[:, start:, None].to(tokens.dtype)
+        return self.prefix.grounding_head((text * keep).sum(1) / keep.sum(1).clamp_min(1.0))
+
+    def flow_and_grounding_loss(self, batch: TrainBatch, generator: torch.Generator | None = None
+                                ) -> tuple[Tensor, Tensor]:
+        """Per-sample flow loss and grounding regression loss (mean squared error over the labelled
+        coordinates), one prefix pass."""
+        if not self.cfg.grounding_dim:
+            raise ValueError("this model has no grounding head (grounding_dim = 0)")
+        if batch.grounding is None:
+            raise ValueError("the batch has no grounding labels (data generated without them?)")
+        if batch.grounding.shape != (batch.actions.shape[0], self.cfg.grounding_dim):
+            raise ValueError(f"grounding labels of shape {tuple(batch.grounding.shape)}, the head predicts "
+                             f"({batch.actions.shape[0]}, {self.cfg.grounding_dim})")
+        actions = batch.actions.to(self.expert.pos.device, torch.float32)
+        features = self.encode_images(batch.obs)
+        tokens, mask, _ = self.prefix_tokens(features, batch.prompts, batch.obs.state)
+        prefix = self._make_prefix(tokens, mask)
+        noise = torch.randn(actions.shape, generator=generator, device=actions.device)
+        t = sample_flow_time(actions.shape[0], generator=generator, device=actions.device)
+        x_t, target = flow_matching_pair(actions, noise, t)
+        flow = (self.velocity(prefix, x_t, t) - target).pow(2).mean(dim=(1, 2))
+        where = batch.grounding.to(actions.device, torch.float32)
+        known = ~torch.isnan(where)  # NaN: no label at this frame (e.g. the object is in the gripper)
+        err = (self.ground(tokens, mask) - where.nan_to_num()).pow(2) * known
+        return flow, err.sum(1) / known.sum(1).clamp_min(1)
+
     def flow_loss_and_hidden(self, batch: TrainBatch, generator: torch.Generator | None = None,
                              hidden_layer: int | None = None) -> tuple[Tensor, Tensor | None, Tensor]:
         """Per-sample flow loss, the image tokens after prefix block `hidden_layer` (or None),
@@ -331,8 +370,12 @@ class TinyVLA(nn.Module):
         return ("expert.action_in.*", "expert.action_out.*", "expert.time_mlp_in.*", "expert.time_mlp_out.*",
                 "prefix.state_proj.*")
 
-    def forward(self, batch: TrainBatch, generator: torch.Generator | None = None) -> Tensor:
-        """Per-sample flow loss: the trainer calls the module (so DDP wrappers see a forward)."""
+    def forward(self, batch: TrainBatch, generator: torch.Generator | None = None,
+                with_grounding: bool = False) -> Tensor | tuple[Tensor, Tensor]:
+        """Per-sample flow loss (with_grounding: and grounding loss): the trainer calls the module,
+        so DDP wrappers see a forward."""
+        if with_grounding:
+            return self.flow_and_grounding_loss(batch, generator)
         return self.flow_loss(batch, generator)
 
     # ---- checkpoints ------------------------------------------------------------------------

@@ -200,6 +200,25 @@ class TabletopEnv:
         into = np.stack([side * s, c], axis=-1)
         return self.door_hinge + self.door_handle[..., :1] * along + self.door_handle[..., 1:] * into
 
+    def goal_points(self) -> np.ndarray:
+        """Where the prompt's goal is, now (n, 4): the thing to grasp (the object; a door's knob)
+        and where it must go (the fixture or base object; the knob again for a door), table units.
+
+        Privileged labels for a grounding loss ("where is the red mug?"), never a policy input.
+        The thing to grasp is NaN (no label) while it is in the gripper: it is then where the
+        gripper is, which says nothing about the words.
+        """
+        r = np.arange(self.num_envs)
+        kind, obj, tgt = self.goal[:, 0], np.maximum(self.goal[:, 1], 0), np.maximum(self.goal[:, 2], 0)
+        knob = self.handle_pos()[r, np.minimum(tgt, MAX_DOORS - 1)]
+        subject = np.where((kind == OPEN)[:, None], knob, self.obj_pos[r, obj])
+        dest = np.where((kind == PLACE)[:, None], self.fix_pos[r, np.minimum(tgt, MAX_FIXTURES - 1)],
+                        self.obj_pos[r, np.minimum(tgt, MAX_OBJECTS - 1)])
+        dest = np.where((kind == OPEN)[:, None], knob, dest)
+        held = np.where(kind == OPEN, self.held_door == tgt, self.held_obj == obj)
+        subject = np.where(held[:, None], np.nan, subject)
+        return np.concatenate([subject, dest], axis=1).astype(np.float32)
+
     def _angle_at(self, rows: np.ndarray, k: np.ndarray, point: np.ndarray) -> np.ndarray:
         """Door angle that puts door k's knob on the ray from its hinge through `point`."""
         v = point - self.door_hinge[rows, k]
