@@ -44,8 +44,8 @@ class ReproduceConfig:
     # λ is chosen on validation seeds before the main jobs: delock_no_cpg on these tasks per λ
     lam_sweep: tuple[float, ...] = (1e-6, 1e-4, 1e-2, 1.0)
     lam_tasks: tuple[str, ...] = ("T2", "T6", "T7")
-    workers: int = 2
-    shard: str = "0/1"
+    workers: int = 2               # parallel job processes (one torch thread each)
+    shard: str = "0/1"             # i/n: run every n-th job from the i-th (split a run across machines)
     out: Path | None = None        # default: results/<date>[-quick]
     base: Path | None = None       # default: the shipped generalist
     report_only: bool = False
