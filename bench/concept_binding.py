@@ -52,6 +52,8 @@ def main() -> None:
     ap.add_argument("--set", nargs="*", default=[], help="TinyVLAConfig overrides for a scratch model, key=value")
     ap.add_argument("--grounding", type=float, default=0.0,
                     help="weight of the prefix's grounding loss (scratch model; 0: flow loss only)")
+    ap.add_argument("--first-frame-share", type=float, default=0.0,
+                    help="share of each batch drawn from episodes' first frames")
     ap.add_argument("--episodes", type=int, default=150, help="per prompt")
     ap.add_argument("--trials", type=int, default=20)
     ap.add_argument("--out", type=Path, default=Path("runs/concept_binding"))
@@ -76,7 +78,8 @@ def main() -> None:
     train_cfg = TrainConfig(steps=args.steps, batch_size=32, lr=args.lr, warmup_steps=200, schedule="cosine",
                             log_every=100, checkpoint_every=10**9)
     loss = {"loss_fn": grounded_flow_loss(args.grounding)} if args.grounding else {}
-    train(model, DatasetBatches(data, action_repr="absolute", horizon=model.horizon), train_cfg, args.out, **loss)
+    train(model, DatasetBatches(data, action_repr="absolute", horizon=model.horizon,
+                                     first_frame_share=args.first_frame_share), train_cfg, args.out, **loss)
     model.eval()
     t_train = time.time() - t0
     policy = model_policy(model, GuidanceConfig(1.0, ()))

@@ -161,3 +161,14 @@ def test_datasets_without_grounding_still_load_and_sample(t2, tmp_path):
     bare = dataclasses.replace(t2, grounding=None)
     back = DemoDataset.load(bare.save(tmp_path / "bare"))
     assert back.grounding is None and "grounding" not in back.sample_batch(np.random.default_rng(0), 3)
+
+
+def test_first_frame_share_draws_episode_starts(t2):
+    rng = np.random.default_rng(0)
+    batch = t2.sample_batch(rng, 8, first_frame_share=0.5)
+    assert (batch["frame_index"][:4] == 0).all()
+    assert len(batch["prompts"]) == 8
+    plain = t2.sample_batch(np.random.default_rng(0), 8)
+    assert plain["frame_index"].any()
+    with pytest.raises(ValueError, match="first_frame_share"):
+        t2.sample_batch(rng, 8, first_frame_share=1.5)

@@ -91,3 +91,5 @@ def test_pretrain_on_tabletop_trains_the_grounding_head(tmp_path):
 
     with pytest.raises(ValueError, match="grounding_weight"):
         PretrainConfig(grounding_weight=-1.0)
+    with pytest.raises(ValueError, match="first_frame_share"):
+        PretrainConfig(first_frame_share=1.5)

@@ -47,6 +47,7 @@ class DatasetBatches:
     action_repr: str = "delta"
     horizon: int = 10
     weights: Sequence[float] | None = None
+    first_frame_share: float = 0.0  # share of each dataset's rows at episode starts (DemoDataset.sample_batch)
 
     def __post_init__(self) -> None:
         if not self.datasets:
@@ -63,7 +64,8 @@ class DatasetBatches:
 
     def batch(self, step: int, batch_size: int, seed: int) -> TrainBatch:
         rng = np.random.default_rng([seed, step])
-        parts = [ds.sample_batch(rng, n, horizon=self.horizon, action_repr=self.action_repr)
+        extra = {"first_frame_share": self.first_frame_share} if self.first_frame_share else {}
+        parts = [ds.sample_batch(rng, n, horizon=self.horizon, action_repr=self.action_repr, **extra)
                  for ds, n in zip(self.datasets, self._counts(batch_size)) if n > 0]
         return train_batch_from_numpy(parts[0] if len(parts) == 1 else _concat(parts))
 

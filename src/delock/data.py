@@ -105,8 +105,10 @@ class DemoDataset:
 
     # -- sampling ----------------------------------------------------------------------------------
     def sample_batch(self, rng: np.random.Generator, batch_size: int, horizon: int = 10,
-                     action_repr: str = "delta") -> dict:
-        """A batch of (observation, prompt, action chunk) at uniformly random frames.
+                     action_repr: str = "delta", first_frame_share: float = 0.0) -> dict:
+        """A batch of (observation, prompt, action chunk) at uniformly random frames; a share
+        `first_frame_share` of the rows at episodes' first frames instead (the decision frames:
+        before the arm moves, only the words say which object to go for).
 
         Chunks running past their episode's end are padded with its final "hold still" action
         (delta: zero motion with the final grip; absolute: the last waypoint, LIBERO's rotation
@@ -115,8 +117,13 @@ class DemoDataset:
         """
         if batch_size < 1 or horizon < 1:
             raise ValueError(f"batch_size and horizon must be positive, got {batch_size}, {horizon}")
+        if not 0.0 <= first_frame_share <= 1.0:
+            raise ValueError(f"first_frame_share must be in [0, 1], got {first_frame_share}")
         acts = self.actions(action_repr)
         f = rng.integers(0, self.num_frames, size=batch_size)
+        n_first = int(round(first_frame_share * batch_size))
+        if n_first:
+            f[:n_first] = self.episode_start[rng.integers(0, self.num_episodes, size=n_first)]
         ep = self.episode_index[f].astype(np.int64)
         last = self.episode_start[ep] + self.episode_length[ep] - 1
         idx = f[:, None] + np.arange(horizon)[None, :]

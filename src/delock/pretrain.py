@@ -5,7 +5,9 @@
 
 Where the demos carry grounding labels (the tabletop suite's: where the prompt's object and
 target are), the loss adds `grounding_weight` × the prefix's grounding loss, so the prompt tokens
-must locate what the words name (see docs/model_card.md for why the flow loss alone did not).
+must locate what the words name, and a share `first_frame_share` of every batch comes from the
+episodes' first frames, where nothing but the words says which object to go for (later frames
+let the arm's heading give the answer away). See docs/model_card.md for why each is needed.
 
 Writes <out>/model (config.json + model.safetensors + metadata.json), the trainer's
 metrics.jsonl and loss.png, and the demo data's manifest. The shipped checkpoint in
@@ -47,10 +49,13 @@ class PretrainConfig:
     image_size: int = 64           # camera images, square (the suite's renderer)
     sim_workers: int = 2           # simulator processes (LIBERO only)
     grounding_weight: float = 5.0  # weight of the grounding loss where the data has labels (0: flow loss only)
+    first_frame_share: float = 0.25  # share of each batch at episodes' first frames (the decision frames)
 
     def __post_init__(self) -> None:
         if self.grounding_weight < 0:
             raise ValueError(f"grounding_weight must be >= 0, got {self.grounding_weight}")
+        if not 0.0 <= self.first_frame_share <= 1.0:
+            raise ValueError(f"first_frame_share must be in [0, 1], got {self.first_frame_share}")
 
 
 def vocabulary(prompts) -> tuple[str, ...]:
@@ -118,8 +123,9 @@ def run(cfg: PretrainConfig) -> Path:
                             seed=cfg.seed, log_every=50, checkpoint_every=1000, schedule="cosine")
     out = Path(cfg.out)
     loss = {"loss_fn": grounded_flow_loss(cfg.grounding_weight)} if grounded else {}
-    train(model, DatasetBatches([data], action_repr=cfg.action_repr, horizon=model_cfg.horizon), train_cfg, out,
-          **loss)
+    batches = DatasetBatches([data], action_repr=cfg.action_repr, horizon=model_cfg.horizon,
+                             first_frame_share=cfg.first_frame_share)
+    train(model, batches, train_cfg, out, **loss)
     wall = time.time() - t0
     meta = {
         "kind": "generalist",
