@@ -9,6 +9,11 @@ does not ask for it" (the generalist's concept-word problem, docs/model_card.md)
 
     python bench/grounding_probe.py                            # base size, 4,000 steps
     python bench/grounding_probe.py --set stem_channels=16,48  # 8x8 tokens per camera
+    python bench/grounding_probe.py --checkpoint src/delock/assets/generalist  # a trained head, no training
+
+--checkpoint measures a pre-trained model's grounding head instead (every task whose prompt names
+one of several candidates, plus T6): the error on the named object's position at the first frames
+of held-out scenes. An error near the spread means the prefix does not know which object the words name.
 """
 
 from __future__ import annotations
@@ -35,10 +40,10 @@ def _override(text: str) -> tuple[str, object]:
     return key, tuple(int(v) for v in value.split(",")) if "," in value else int(value)
 
 
-def first_frames(seed: int, episodes: int, suite: SuiteConfig) -> list[dict]:
+def first_frames(seed: int, episodes: int, suite: SuiteConfig, tasks=BINDING_TASKS) -> list[dict]:
     """Per (task, prompt): the first frames of its demos and the named object's position."""
     out = []
-    for task in BINDING_TASKS:
+    for task in tasks:
         for cond in TASKS[task].conditions():
             if cond.name.startswith("ood"):
                 continue
@@ -63,10 +68,19 @@ def main() -> None:
     ap.add_argument("--lr", type=float, default=1e-3)
     ap.add_argument("--episodes", type=int, default=150, help="training demos per prompt (held-out: 40)")
     ap.add_argument("--set", nargs="*", default=[], help="TinyVLAConfig overrides, key=value")
+    ap.add_argument("--checkpoint", default=None, help="measure this model's grounding head (no training)")
     args = ap.parse_args()
     torch.set_num_threads(1)
     torch.manual_seed(0)
     suite = SuiteConfig(action_repr="absolute")
+    if args.checkpoint is not None:
+        model = TinyVLA.from_pretrained(args.checkpoint)
+        print("| task/condition | error on the named object (x, y mean) | spread of its position |\n|---|---|---|")
+        for p in first_frames(99, 40, suite, ("T2", "T3", "T4", "T8", "T6")):
+            with torch.no_grad():
+                err = (predict(model, p, np.arange(len(p["state"])))[:, :2] - torch.from_numpy(p["where"])).abs().mean()
+            print(f"| {p['name']} | {err.item():.3f} | {np.abs(p['where'] - p['where'].mean(0)).mean():.3f} |")
+        return
     train, held_out = first_frames(7, args.episodes, suite), first_frames(99, 40, suite)
     words = vocabulary([p for part in train for p in part["prompts"]])
     cfg = TinyVLAConfig.preset("base", words=words, image_size=suite.image_size, state_dim=3, grounding_dim=2,
