@@ -333,15 +333,8 @@ class TinyVLA(nn.Module):
         if batch.grounding.shape != (batch.actions.shape[0], self.cfg.grounding_dim):
             raise ValueError(f"grounding labels of shape {tuple(batch.grounding.shape)}, the head predicts "
                              f"({batch.actions.shape[0]}, {self.cfg.grounding_dim})")
-        actions = batch.actions.to(self.expert.pos.device, torch.float32)
-        features = self.encode_images(batch.obs)
-        tokens, mask, _ = self.prefix_tokens(features, batch.prompts, batch.obs.state)
-        prefix = self._make_prefix(tokens, mask)
-        noise = torch.randn(actions.shape, generator=generator, device=actions.device)
-        t = sample_flow_time(actions.shape[0], generator=generator, device=actions.device)
-        x_t, target = flow_matching_pair(actions, noise, t)
-        flow = (self.velocity(prefix, x_t, t) - target).pow(2).mean(dim=(1, 2))
-        where = batch.grounding.to(actions.device, torch.float32)
+        flow, _, _, (tokens, mask) = self._flow_pass(batch, generator)
+        where = batch.grounding.to(flow.device, torch.float32)
         known = ~torch.isnan(where)  # NaN: no label at this frame (e.g. the object is in the gripper)
         err = (self.ground(tokens, mask) - where.nan_to_num()).pow(2) * known
         return flow, err.sum(1) / known.sum(1).clamp_min(1)
@@ -350,6 +343,10 @@ class TinyVLA(nn.Module):
                              hidden_layer: int | None = None) -> tuple[Tensor, Tensor | None, Tensor]:
         """Per-sample flow loss, the image tokens after prefix block `hidden_layer` (or None),
         and the image-token mask (for alignment losses such as Spatial Forcing)."""
+        return self._flow_pass(batch, generator, hidden_layer)[:3]
+
+    def _flow_pass(self, batch: TrainBatch, generator: torch.Generator | None, hidden_layer: int | None = None):
+        """One training forward: (per-sample flow loss, hidden image tokens, image mask, (prefix tokens, mask))."""
         actions = batch.actions.to(self.expert.pos.device, torch.float32)
         features = self.encode_images(batch.obs)
         tokens, mask, hidden = self.prefix_tokens(features, batch.prompts, batch.obs.state, return_layer=hidden_layer)
@@ -358,7 +355,7 @@ class TinyVLA(nn.Module):
         t = sample_flow_time(actions.shape[0], generator=generator, device=actions.device)
         x_t, target = flow_matching_pair(actions, noise, t)
         loss = (self.velocity(prefix, x_t, t) - target).pow(2).mean(dim=(1, 2))
-        return loss, hidden, features.mask
+        return loss, hidden, features.mask, (tokens, mask)
 
     def vision_parameters(self) -> list[str]:
         return [n for n, _ in self.named_parameters() if n.startswith("vision.")]
