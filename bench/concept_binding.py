@@ -10,6 +10,7 @@ ignores it spreads its choice over the candidates ("acted on").
     python bench/concept_binding.py --steps 5000 --set stem_channels=16,48 # 8x8 tokens per camera
     python bench/concept_binding.py --steps 4000 --lr 5e-4 --init src/delock/assets/generalist
     python bench/concept_binding.py --steps 5000 --grounding 1.0           # + the grounding loss
+    python bench/concept_binding.py --steps 5000 --grounding 5.0 --first-frame-share 0.25  # v3's recipe
 
 --init continues from a checkpoint (the shipped generalist: does more concept-only training
 bind the words it already has?). One seed; 20 trials per prompt.
