@@ -64,8 +64,8 @@ class DatasetBatches:
 
     def batch(self, step: int, batch_size: int, seed: int) -> TrainBatch:
         rng = np.random.default_rng([seed, step])
-        extra = {"first_frame_share": self.first_frame_share} if self.first_frame_share else {}
-        parts = [ds.sample_batch(rng, n, horizon=self.horizon, action_repr=self.action_repr, **extra)
+        parts = [ds.sample_batch(rng, n, horizon=self.horizon, action_repr=self.action_repr,
+                                 first_frame_share=self.first_frame_share)
                  for ds, n in zip(self.datasets, self._counts(batch_size)) if n > 0]
         return train_batch_from_numpy(parts[0] if len(parts) == 1 else _concat(parts))
 
