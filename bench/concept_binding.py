@@ -12,6 +12,11 @@ ignores it spreads its choice over the candidates ("acted on").
     python bench/concept_binding.py --steps 5000 --grounding 1.0           # + the grounding loss
     python bench/concept_binding.py --steps 5000 --grounding 5.0 --first-frame-share 0.25  # v3's recipe
 
+    python bench/concept_binding.py --steps 5000 --grounding 5.0 --first-frame-share 0.25 --unpaired
+
+By default every prompt's demos use the same scene seeds (data seed 7), so each scene appears
+under each of its prompts: contrast pairs, as `delock pretrain --instructions-per-scene 2` makes
+them. --unpaired draws each prompt's scenes from its own seed (the same amount of data, no pairs).
 --init continues from a checkpoint (the shipped generalist: does more concept-only training
 bind the words it already has?). One seed; 20 trials per prompt.
 """
@@ -56,6 +61,7 @@ def main() -> None:
     ap.add_argument("--first-frame-share", type=float, default=0.0,
                     help="share of each batch drawn from episodes' first frames")
     ap.add_argument("--episodes", type=int, default=150, help="per prompt")
+    ap.add_argument("--unpaired", action="store_true", help="each prompt's scenes from its own data seed")
     ap.add_argument("--trials", type=int, default=20)
     ap.add_argument("--out", type=Path, default=Path("runs/concept_binding"))
     args = ap.parse_args()
@@ -64,7 +70,8 @@ def main() -> None:
     t0 = time.time()
     suite = SuiteConfig(action_repr="absolute")
     conditions = [(t, c) for t in BINDING_TASKS for c in TASKS[t].conditions() if not c.name.startswith("ood")]
-    data = [generate_demos(t, args.episodes, seed=7, config=suite, condition=c) for t, c in conditions]
+    data = [generate_demos(t, args.episodes, seed=7 + (1000 * k if args.unpaired else 0), config=suite, condition=c)
+            for k, (t, c) in enumerate(conditions)]
     print(f"data: {sum(d.num_frames for d in data)} frames in {time.time() - t0:.0f}s")
     if args.init is None:
         words = vocabulary([p for d in data for p in d.prompts])

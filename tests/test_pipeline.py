@@ -93,3 +93,8 @@ def test_pretrain_on_tabletop_trains_the_grounding_head(tmp_path):
         PretrainConfig(grounding_weight=-1.0)
     with pytest.raises(ValueError, match="first_frame_share"):
         PretrainConfig(first_frame_share=1.5)
+    with pytest.raises(ValueError, match="instructions_per_scene"):
+        PretrainConfig(instructions_per_scene=5)
+    with pytest.raises(ValueError, match="tabletop suite only"):
+        PretrainConfig(suite="libero", instructions_per_scene=2)
+    assert PretrainConfig(suite="libero").instructions_per_scene is None  # LIBERO's default stays valid

@@ -234,3 +234,50 @@ def test_objects_are_large_and_visually_distinct():
         assert max(width, height) >= 9 and min(width, height) >= 6, key
         sigs.add(tuple(sorted(set(zip(a.dy[i].tolist(), a.dx[i].tolist(), a.colour[i].tolist())))))
     assert len(sigs) == len(OBJECT_KEYS)
+
+
+def _layout(sc: Scene):
+    return ([(o.kind, o.colour, o.pos) for o in sc.objects], [f.pos for f in sc.fixtures],
+            [d.hinge for d in sc.doors], sc.ee, sc.family, sc.cameras)
+
+
+def test_pretrain_variants_keep_the_layout_and_name_another_candidate():
+    from delock.suites.tabletop.env import _seed_rng
+
+    changed = {}
+    for seed in range(300):
+        base = pretrain_scene(_seed_rng(seed), 0.5)
+        assert _layout(pretrain_scene(_seed_rng(seed), 0.5, variant=0)) == _layout(base)
+        assert pretrain_scene(_seed_rng(seed), 0.5, variant=0).prompt == base.prompt
+        other = pretrain_scene(_seed_rng(seed), 0.5, variant=1)
+        assert _layout(other) == _layout(base)
+        if other.prompt != base.prompt:
+            assert other.goal != base.goal  # another instruction names another goal
+        changed.setdefault(base.family, []).append(other.prompt != base.prompt)
+    # Every family with two or more candidates always changes its instruction; T1 has one prompt.
+    for family in ("T2", "T3", "T5", "T6", "T7", "T8", "spatial_object", "side_plate", "stack", "microwave", "door"):
+        assert all(changed[family]), family
+    assert not any(changed["T1"])
+    with pytest.raises(ValueError, match="variant"):
+        pretrain_scene(_seed_rng(0), 0.5, variant=-1)
+
+
+def test_pretrain_instructions_record_each_scene_under_two_prompts():
+    from delock.data import generate_demos
+
+    ds = generate_demos("pretrain", 24, seed=3, config=SuiteConfig(pretrain_instructions=2), batch_size=12)
+    starts = np.flatnonzero(ds.frame_index == 0)
+    seeds = [ep["seed"] for ep in ds.episodes]
+    pairs = 0
+    for i in range(len(seeds) - 1):
+        a, b = ds.episodes[i], ds.episodes[i + 1]
+        if seeds[i + 1] == seeds[i] + 2**40:  # the same scene under its second instruction
+            pairs += 1
+            for cam in ds.images:  # identical first images: only the words differ
+                assert np.array_equal(ds.images[cam][starts[i]], ds.images[cam][starts[i + 1]])
+            assert a["family"] == b["family"]
+    assert pairs >= 8  # expert failures can break a few pairs
+    single = generate_demos("pretrain", 6, seed=3, config=SuiteConfig(), batch_size=6)
+    assert all(ep["seed"] < 2**40 for ep in single.episodes)
+    with pytest.raises(ValueError, match="pretrain_instructions"):
+        SuiteConfig(pretrain_instructions=0)

@@ -37,7 +37,7 @@ import numpy as np
 from delock import __version__
 from delock.suites import spec
 from delock.suites.tabletop.config import SuiteConfig
-from delock.suites.tabletop.env import ACTION_DIM, SOURCES, STATE_DIM, TabletopEnv
+from delock.suites.tabletop.env import ACTION_DIM, SOURCES, STATE_DIM, VARIANT_STRIDE, TabletopEnv
 from delock.suites.tabletop.expert import commands_to_actions, expert_commands
 
 FORMAT_VERSION = 1
@@ -316,6 +316,10 @@ def generate_demos(source: str, episodes: int, seed: int = 0, config: SuiteConfi
     config = config or SuiteConfig()
     budget = int(np.ceil(episodes * max_attempts_factor)) + 8
     seeds = episode_seeds(seed, budget)
+    if source == "pretrain" and config.pretrain_instructions > 1:
+        # Each scene back to back under its instruction variants (contrast pairs).
+        k = config.pretrain_instructions
+        seeds = (seeds[: -(-budget // k), None] + VARIANT_STRIDE * np.arange(k)).reshape(-1)[:budget]
     rng = np.random.default_rng(np.random.SeedSequence([int(seed), 0xE1]))
     env: TabletopEnv | None = None
     scratch: dict[str, np.ndarray] = {}

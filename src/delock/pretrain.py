@@ -7,7 +7,10 @@ Where the demos carry grounding labels (the tabletop suite's: where the prompt's
 target are), the loss adds `grounding_weight` × the prefix's grounding loss, so the prompt tokens
 must locate what the words name, and a share `first_frame_share` of every batch comes from the
 episodes' first frames, where nothing but the words says which object to go for (later frames
-let the arm's heading give the answer away). See docs/model_card.md for why each is needed.
+let the arm's heading give the answer away). On the tabletop suite each scene is recorded under
+`instructions_per_scene` of its instructions (contrast pairs: the same images, another object
+named), so a scene's layout cannot stand in for its words. See docs/model_card.md for why each
+is needed.
 
 Writes <out>/model (config.json + model.safetensors + metadata.json), the trainer's
 metrics.jsonl and loss.png, and the demo data's manifest. The shipped checkpoint in
@@ -35,7 +38,7 @@ class PretrainConfig:
     """Pre-train the tiny generalist VLA."""
 
     suite: Literal["tabletop", "libero"] = "tabletop"
-    episodes: int = 4000
+    episodes: int = 6000
     data_seed: int = 0
     steps: int = 36000
     batch_size: int = 32
@@ -50,12 +53,18 @@ class PretrainConfig:
     sim_workers: int = 2           # simulator processes (LIBERO only)
     grounding_weight: float = 5.0  # weight of the grounding loss where the data has labels (0: flow loss only)
     first_frame_share: float = 0.25  # share of each batch at episodes' first frames (the decision frames)
+    instructions_per_scene: int | None = None  # tabletop: each scene under this many instructions (None: 2)
 
     def __post_init__(self) -> None:
         if self.grounding_weight < 0:
             raise ValueError(f"grounding_weight must be >= 0, got {self.grounding_weight}")
         if not 0.0 <= self.first_frame_share <= 1.0:
             raise ValueError(f"first_frame_share must be in [0, 1], got {self.first_frame_share}")
+        if self.instructions_per_scene is not None:
+            if not 1 <= self.instructions_per_scene <= 4:
+                raise ValueError(f"instructions_per_scene must be in [1, 4], got {self.instructions_per_scene}")
+            if self.suite != "tabletop" and self.instructions_per_scene != 1:
+                raise ValueError("instructions_per_scene applies to the tabletop suite only")
 
 
 def vocabulary(prompts) -> tuple[str, ...]:
@@ -106,7 +115,8 @@ def run(cfg: PretrainConfig) -> Path:
     torch.set_num_threads(cfg.threads)
     torch.manual_seed(cfg.seed)
     t0 = time.time()
-    extra = {"workers": cfg.sim_workers} if cfg.suite == "libero" else {}
+    extra = ({"workers": cfg.sim_workers} if cfg.suite == "libero"
+             else {"pretrain_instructions": cfg.instructions_per_scene or 2})
     suite_config = registry.suite_config(cfg.suite, image_size=cfg.image_size, action_repr=cfg.action_repr, **extra)
     print(f"generating {cfg.episodes} {cfg.suite} pre-training episodes (seed {cfg.data_seed}) ...")
     data = registry.generate_demos(cfg.suite, "pretrain", cfg.episodes, cfg.data_seed, suite_config)

@@ -24,6 +24,9 @@ class SuiteConfig:
     pretrain_task_mix: share of pre-training episodes drawn from the eight benchmark scene
         families (with any of their prompts and both placement regions); the rest comes from the
         broad families.
+    pretrain_instructions: how many times each pre-training scene is recorded, each time with
+        another of its instructions (the same layout, another object or target named), so that
+        the words are all that tells the episodes apart; 1 records each scene once.
     """
 
     image_size: int = 64
@@ -33,6 +36,7 @@ class SuiteConfig:
     wrist_fov: float = 1.2
     wrist_ahead: float = 0.25
     pretrain_task_mix: float = 0.5
+    pretrain_instructions: int = 1
 
     def __post_init__(self) -> None:
         if not isinstance(self.image_size, int) or not 16 <= self.image_size <= 256:
@@ -49,3 +53,5 @@ class SuiteConfig:
             raise ValueError(f"wrist_ahead must be in [0, wrist_fov / 2], got {self.wrist_ahead!r}")
         if not 0.0 <= self.pretrain_task_mix <= 1.0:
             raise ValueError(f"pretrain_task_mix must be in [0, 1], got {self.pretrain_task_mix!r}")
+        if not isinstance(self.pretrain_instructions, int) or not 1 <= self.pretrain_instructions <= 4:
+            raise ValueError(f"pretrain_instructions must be an int in [1, 4], got {self.pretrain_instructions!r}")

@@ -39,6 +39,8 @@ MAX_OBJECTS, MAX_FIXTURES, MAX_DOORS = 5, 2, 2  # 5: T4's probe adds two foods t
 PLACE, STACK, OPEN = (GOAL_KINDS.index(k) for k in ("place", "stack", "open"))
 NO_GOAL = -1
 SOURCES: tuple[str, ...] = (*spec.TASKS, "pretrain")
+# A pre-training seed s + v * VARIANT_STRIDE is scene s under instruction variant v.
+VARIANT_STRIDE = 2**40
 
 
 def _seed_rng(seed: int) -> np.random.Generator:
@@ -139,11 +141,11 @@ class TabletopEnv:
         self.condition = self.resolve_condition(condition)
         scenes = []
         for seed in seeds:
-            rng = _seed_rng(seed)
             if self.task is None:
-                scenes.append(pretrain_scene(rng, self.config.pretrain_task_mix))
+                variant, scene_seed = divmod(seed, VARIANT_STRIDE)
+                scenes.append(pretrain_scene(_seed_rng(scene_seed), self.config.pretrain_task_mix, variant))
             else:
-                scenes.append(condition_scene(self.task.id, rng, self.condition))
+                scenes.append(condition_scene(self.task.id, _seed_rng(seed), self.condition))
         return self.reset_to(scenes, seeds)
 
     def reset_to(self, scenes: Sequence[Scene], seeds: Sequence[int] | None = None) -> dict:

@@ -5,6 +5,12 @@ either placement region), so the generalist meets every benchmark prompt; the re
 broad families over the whole table: more kinds (bowls, balls, bananas), every colour, every
 spatial relation, other door labels. Cameras follow the family: the wrist-only families (two
 plates side by side, stacked microwaves) mask the third-person camera, as T5/T6 do.
+
+Every sampler takes a `variant`: the same random draws give the same layout, and the variant
+rotates which of the scene's candidates the instruction names (variant 0 is the sampler's own
+random choice). Recording a scene under two variants gives a contrast pair: the same images,
+other words, another goal, so only the words tell the episodes apart (`SuiteConfig.
+pretrain_instructions`). A scene with one candidate (T1, a lone object) repeats its instruction.
 """
 
 from __future__ import annotations
@@ -40,7 +46,11 @@ def _fixture_kind(rng) -> str:
     return _choice(rng, ("plate", "plate", "stove", "box"))
 
 
-def place_family(rng) -> Scene:
+def _rotate(choice: int, variant: int, n: int) -> int:
+    return (choice + variant) % n
+
+
+def place_family(rng, variant: int = 0) -> Scene:
     """Put one of 1-4 distinct objects on a plate / stove / into a box, anywhere on the table."""
     ee = _start(rng)
     lay = Layout(rng, [(ee, 0.05)])
@@ -60,12 +70,12 @@ def place_family(rng) -> Scene:
         bare = colour is None or (kinds.count(kind) == 1 and rng.random() < 0.3)
         label = kind if bare else describe(kind, colour)
         objects.append(Obj(kind, colour, lay.sample(KINDS[kind].radius, ANYWHERE), label))
-    target = int(rng.integers(len(objects)))
+    target = _rotate(int(rng.integers(len(objects))), variant, len(objects))
     prompt = grammar.place(objects[target].label, fkind)
     return Scene(tuple(objects), (fixture,), (), (), ee, prompt, Goal("place", target, 0), _BOTH, "place")
 
 
-def spatial_object_family(rng) -> Scene:
+def spatial_object_family(rng, variant: int = 0) -> Scene:
     """Two identical objects side by side (left/right in the third-person image), maybe a distractor."""
     ee = _start(rng)
     lay = Layout(rng, [(ee, 0.05)])
@@ -77,46 +87,50 @@ def spatial_object_family(rng) -> Scene:
     if rng.random() < 0.5:
         other = _random_object(rng, tuple(k for k in KINDS if k != kind))
         objects.append(Obj(*other, lay.sample(KINDS[other[0]].radius, ANYWHERE), describe(*other)))
-    target = int(rng.integers(2))
+    target = _rotate(int(rng.integers(2)), variant, 2)
     prompt = grammar.place(objects[target].label, fkind)
     return Scene(tuple(objects), (fixture,), (), (), ee, prompt, Goal("place", target, 0), _BOTH, "spatial_object")
 
 
-def side_plate_family(rng) -> Scene:
+def side_plate_family(rng, variant: int = 0) -> Scene:
     """T6's layout with any object: put it on the left or right plate (wrist camera only)."""
     kind, colour = _random_object(rng)
     label = describe(kind, colour) if colour and rng.random() < 0.5 else kind
     objects, plates, ee = side_plates_scene(rng, kind, colour, label)
-    side = int(rng.integers(2))
+    side = _rotate(int(rng.integers(2)), variant, 2)
     prompt = grammar.place(label, "plate", ("left", "right")[side])
     return Scene(tuple(objects), tuple(plates), (), (), ee, prompt, Goal("place", 0, side), _WRIST, "side_plate",
                  acted_role="target")
 
 
-def stack_family(rng) -> Scene:
+def stack_family(rng, variant: int = 0) -> Scene:
     ee = _start(rng)
     lay = Layout(rng, [(ee, 0.05)])
     colours = [COLOURS[i] for i in rng.permutation(len(COLOURS))[: int(rng.integers(2, 4))]]
     blocks = [Obj("block", c, lay.sample(KINDS["block"].radius, (-0.8, 0.8, -0.6, 0.8)), f"{c} block") for c in colours]
     top, base = (int(i) for i in rng.permutation(len(blocks))[:2])
+    # The reversed order first (as T3 contrasts them), then pairs with the third block.
+    pairs = [(top, base), (base, top)] + [q for o in range(len(blocks)) if o not in (top, base)
+                                          for q in ((top, o), (o, top))]
+    top, base = pairs[variant % len(pairs)]
     prompt = grammar.stack(colours[top], colours[base])
     return Scene(tuple(blocks), (), (), (), ee, prompt, Goal("stack", top, base), _BOTH, "stack")
 
 
-def microwave_family(rng) -> Scene:
+def microwave_family(rng, variant: int = 0) -> Scene:
     bodies, doors, ee = microwave_scene(rng)
-    k = int(rng.integers(2))
+    k = _rotate(int(rng.integers(2)), variant, 2)
     prompt = grammar.open_microwave(("lower", "upper")[k])
     return Scene((), (), tuple(bodies), tuple(doors), ee, prompt, Goal("open", -1, k), _WRIST, "microwave",
                  acted_role="door")
 
 
-def door_family(rng) -> Scene:
+def door_family(rng, variant: int = 0) -> Scene:
     """A two-door cabinet with two different food labels; open by label or by side."""
     i, j = rng.permutation(len(ICONS))[:2]
     icons = (ICONS[int(i)], ICONS[int(j)])
     bodies, doors, ee = cabinet_scene(rng, icons)
-    k = int(rng.integers(2))
+    k = _rotate(int(rng.integers(2)), variant, 2)
     prompt = grammar.open_labeled_door(icons[k]) if rng.random() < 0.7 else grammar.open_side_door(("left", "right")[k])
     return Scene((), (), tuple(bodies), tuple(doors), ee, prompt, Goal("open", -1, k), _BOTH, "door", acted_role="door")
 
@@ -131,14 +145,19 @@ FAMILIES = {
 }
 
 
-def pretrain_scene(rng: np.random.Generator, task_mix: float) -> Scene:
-    """One pre-training scene: a benchmark scene with a random prompt, or a broad family."""
+def pretrain_scene(rng: np.random.Generator, task_mix: float, variant: int = 0) -> Scene:
+    """One pre-training scene: a benchmark scene with a random prompt, or a broad family.
+
+    `variant` rotates the instruction among the scene's candidates (see the module docstring)."""
+    if variant < 0:
+        raise ValueError(f"variant must be >= 0, got {variant}")
     if rng.random() < task_mix:
         task = spec.TASKS[_choice(rng, sorted(spec.TASKS))]
-        prompt = _choice(rng, task.prompts)
+        i = _rotate(int(rng.integers(len(task.prompts))), variant, len(task.prompts))
         ood = bool(task.has_ood and rng.random() < 0.5)
-        return task_scene(task.id, rng, prompt, ood, trained_goal=False)
+        # A task's scene does not depend on its prompt, so every variant gets the same layout.
+        return task_scene(task.id, rng, task.prompts[i], ood, trained_goal=False)
     names = list(FAMILIES)
     weights = np.array([FAMILIES[n][1] for n in names])
     name = names[int(rng.choice(len(names), p=weights / weights.sum()))]
-    return FAMILIES[name][0](rng)
+    return FAMILIES[name][0](rng, variant)
