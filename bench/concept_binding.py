@@ -18,7 +18,7 @@ By default every prompt's demos use the same scene seeds (data seed 7), so each 
 under each of its prompts: contrast pairs, as `delock pretrain --instructions-per-scene 2` makes
 them. --unpaired draws each prompt's scenes from its own seed (the same amount of data, no pairs).
 --init continues from a checkpoint (the shipped generalist: does more concept-only training
-bind the words it already has?). One seed; 20 trials per prompt.
+bind the words it already has?). --seed sets the torch seed; 20 trials per prompt.
 """
 
 from __future__ import annotations
@@ -62,11 +62,12 @@ def main() -> None:
                     help="share of each batch drawn from episodes' first frames")
     ap.add_argument("--episodes", type=int, default=150, help="per prompt")
     ap.add_argument("--unpaired", action="store_true", help="each prompt's scenes from its own data seed")
+    ap.add_argument("--seed", type=int, default=0, help="torch seed (initialisation, batches, flow noise)")
     ap.add_argument("--trials", type=int, default=20)
     ap.add_argument("--out", type=Path, default=Path("runs/concept_binding"))
     args = ap.parse_args()
     torch.set_num_threads(1)
-    torch.manual_seed(0)
+    torch.manual_seed(args.seed)
     t0 = time.time()
     suite = SuiteConfig(action_repr="absolute")
     conditions = [(t, c) for t in BINDING_TASKS for c in TASKS[t].conditions() if not c.name.startswith("ood")]
@@ -83,7 +84,7 @@ def main() -> None:
         if args.set or args.grounding:
             raise SystemExit("--set and --grounding apply to a scratch model only")
         model = TinyVLA.from_pretrained(args.init).train()
-    train_cfg = TrainConfig(steps=args.steps, batch_size=32, lr=args.lr, warmup_steps=200, schedule="cosine",
+    train_cfg = TrainConfig(steps=args.steps, batch_size=32, lr=args.lr, warmup_steps=200, schedule="cosine", seed=args.seed,
                             log_every=100, checkpoint_every=10**9)
     loss = {"loss_fn": grounded_flow_loss(args.grounding)} if args.grounding else {}
     train(model, DatasetBatches(data, action_repr="absolute", horizon=model.horizon,
