@@ -97,4 +97,5 @@ def test_pretrain_on_tabletop_trains_the_grounding_head(tmp_path):
         PretrainConfig(instructions_per_scene=5)
     with pytest.raises(ValueError, match="tabletop suite only"):
         PretrainConfig(suite="libero", instructions_per_scene=2)
-    assert PretrainConfig(suite="libero").instructions_per_scene is None  # LIBERO's default stays valid
+    assert PretrainConfig(suite="libero").instructions_per_scene == 1  # LIBERO's default stays valid
+    assert PretrainConfig().instructions_per_scene == 2

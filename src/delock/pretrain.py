@@ -53,18 +53,19 @@ class PretrainConfig:
     sim_workers: int = 2           # simulator processes (LIBERO only)
     grounding_weight: float = 5.0  # weight of the grounding loss where the data has labels (0: flow loss only)
     first_frame_share: float = 0.25  # share of each batch at episodes' first frames (the decision frames)
-    instructions_per_scene: int | None = None  # tabletop: each scene under this many instructions (None: 2)
+    instructions_per_scene: int | None = None  # tabletop: each scene under this many instructions (None: 2; LIBERO 1)
 
     def __post_init__(self) -> None:
         if self.grounding_weight < 0:
             raise ValueError(f"grounding_weight must be >= 0, got {self.grounding_weight}")
         if not 0.0 <= self.first_frame_share <= 1.0:
             raise ValueError(f"first_frame_share must be in [0, 1], got {self.first_frame_share}")
-        if self.instructions_per_scene is not None:
-            if not 1 <= self.instructions_per_scene <= 4:
-                raise ValueError(f"instructions_per_scene must be in [1, 4], got {self.instructions_per_scene}")
-            if self.suite != "tabletop" and self.instructions_per_scene != 1:
-                raise ValueError("instructions_per_scene applies to the tabletop suite only")
+        if self.instructions_per_scene is None:  # resolved here, so the checkpoint's metadata records it
+            object.__setattr__(self, "instructions_per_scene", 2 if self.suite == "tabletop" else 1)
+        if not 1 <= self.instructions_per_scene <= 4:
+            raise ValueError(f"instructions_per_scene must be in [1, 4], got {self.instructions_per_scene}")
+        if self.suite != "tabletop" and self.instructions_per_scene != 1:
+            raise ValueError("instructions_per_scene applies to the tabletop suite only")
 
 
 def vocabulary(prompts) -> tuple[str, ...]:
@@ -116,7 +117,7 @@ def run(cfg: PretrainConfig) -> Path:
     torch.manual_seed(cfg.seed)
     t0 = time.time()
     extra = ({"workers": cfg.sim_workers} if cfg.suite == "libero"
-             else {"pretrain_instructions": cfg.instructions_per_scene or 2})
+             else {"pretrain_instructions": cfg.instructions_per_scene})
     suite_config = registry.suite_config(cfg.suite, image_size=cfg.image_size, action_repr=cfg.action_repr, **extra)
     print(f"generating {cfg.episodes} {cfg.suite} pre-training episodes (seed {cfg.data_seed}) ...")
     data = registry.generate_demos(cfg.suite, "pretrain", cfg.episodes, cfg.data_seed, suite_config)
