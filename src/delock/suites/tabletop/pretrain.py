@@ -46,8 +46,9 @@ def _fixture_kind(rng) -> str:
     return _choice(rng, ("plate", "plate", "stove", "box"))
 
 
-def _rotate(choice: int, variant: int, n: int) -> int:
-    return (choice + variant) % n
+def _pick(rng, n: int, variant: int) -> int:
+    """A random one of n candidates, rotated by `variant` (the draw is the same for every variant)."""
+    return (int(rng.integers(n)) + variant) % n
 
 
 def place_family(rng, variant: int = 0) -> Scene:
@@ -70,7 +71,7 @@ def place_family(rng, variant: int = 0) -> Scene:
         bare = colour is None or (kinds.count(kind) == 1 and rng.random() < 0.3)
         label = kind if bare else describe(kind, colour)
         objects.append(Obj(kind, colour, lay.sample(KINDS[kind].radius, ANYWHERE), label))
-    target = _rotate(int(rng.integers(len(objects))), variant, len(objects))
+    target = _pick(rng, len(objects), variant)
     prompt = grammar.place(objects[target].label, fkind)
     return Scene(tuple(objects), (fixture,), (), (), ee, prompt, Goal("place", target, 0), _BOTH, "place")
 
@@ -87,7 +88,7 @@ def spatial_object_family(rng, variant: int = 0) -> Scene:
     if rng.random() < 0.5:
         other = _random_object(rng, tuple(k for k in KINDS if k != kind))
         objects.append(Obj(*other, lay.sample(KINDS[other[0]].radius, ANYWHERE), describe(*other)))
-    target = _rotate(int(rng.integers(2)), variant, 2)
+    target = _pick(rng, 2, variant)
     prompt = grammar.place(objects[target].label, fkind)
     return Scene(tuple(objects), (fixture,), (), (), ee, prompt, Goal("place", target, 0), _BOTH, "spatial_object")
 
@@ -97,7 +98,7 @@ def side_plate_family(rng, variant: int = 0) -> Scene:
     kind, colour = _random_object(rng)
     label = describe(kind, colour) if colour and rng.random() < 0.5 else kind
     objects, plates, ee = side_plates_scene(rng, kind, colour, label)
-    side = _rotate(int(rng.integers(2)), variant, 2)
+    side = _pick(rng, 2, variant)
     prompt = grammar.place(label, "plate", ("left", "right")[side])
     return Scene(tuple(objects), tuple(plates), (), (), ee, prompt, Goal("place", 0, side), _WRIST, "side_plate",
                  acted_role="target")
@@ -119,7 +120,7 @@ def stack_family(rng, variant: int = 0) -> Scene:
 
 def microwave_family(rng, variant: int = 0) -> Scene:
     bodies, doors, ee = microwave_scene(rng)
-    k = _rotate(int(rng.integers(2)), variant, 2)
+    k = _pick(rng, 2, variant)
     prompt = grammar.open_microwave(("lower", "upper")[k])
     return Scene((), (), tuple(bodies), tuple(doors), ee, prompt, Goal("open", -1, k), _WRIST, "microwave",
                  acted_role="door")
@@ -130,7 +131,7 @@ def door_family(rng, variant: int = 0) -> Scene:
     i, j = rng.permutation(len(ICONS))[:2]
     icons = (ICONS[int(i)], ICONS[int(j)])
     bodies, doors, ee = cabinet_scene(rng, icons)
-    k = _rotate(int(rng.integers(2)), variant, 2)
+    k = _pick(rng, 2, variant)
     prompt = grammar.open_labeled_door(icons[k]) if rng.random() < 0.7 else grammar.open_side_door(("left", "right")[k])
     return Scene((), (), tuple(bodies), tuple(doors), ee, prompt, Goal("open", -1, k), _BOTH, "door", acted_role="door")
 
@@ -153,7 +154,7 @@ def pretrain_scene(rng: np.random.Generator, task_mix: float, variant: int = 0) 
         raise ValueError(f"variant must be >= 0, got {variant}")
     if rng.random() < task_mix:
         task = spec.TASKS[_choice(rng, sorted(spec.TASKS))]
-        i = _rotate(int(rng.integers(len(task.prompts))), variant, len(task.prompts))
+        i = _pick(rng, len(task.prompts), variant)
         ood = bool(task.has_ood and rng.random() < 0.5)
         # A task's scene does not depend on its prompt, so every variant gets the same layout.
         return task_scene(task.id, rng, task.prompts[i], ood, trained_goal=False)
