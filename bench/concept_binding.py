@@ -11,7 +11,6 @@ ignores it spreads its choice over the candidates ("acted on").
     python bench/concept_binding.py --steps 4000 --lr 5e-4 --init src/delock/assets/generalist
     python bench/concept_binding.py --steps 5000 --grounding 1.0           # + the grounding loss
     python bench/concept_binding.py --steps 5000 --grounding 5.0 --first-frame-share 0.25  # v3's recipe
-
     python bench/concept_binding.py --steps 5000 --grounding 5.0 --first-frame-share 0.25 --unpaired
 
 By default every prompt's demos use the same scene seeds (data seed 7), so each scene appears
