@@ -47,6 +47,22 @@ def test_reproduce_writes_complete_tables(generalist, tmp_path):
     assert f"λ = {sweep['chosen']:g}" in tables and (out / "lambda_sweep.png").exists()
     assert json.loads((out / "jobs" / "T6-delock-s0.json").read_text())["lam"] == sweep["chosen"]
     assert tables.count("## Probes") == 1 and "Lock-in meter vs test success" in tables
+    # recipes that differ only at inference evaluate one training: 6 per task, and delock's seed-0
+    # training on the λ-sweep task is the sweep's run at the chosen λ
+    assert len(list((out / "trainings").iterdir())) == 2 * 6 + 2 - 1
+    jobs = {name: json.loads((out / "jobs" / f"{name}.json").read_text())
+            for name in ("T6-delock-s0", "T6-delock_no_cpg-s0", "T6-sft-s0", "T6-retain-s0", "T4-delock_no_cpg-s0",
+                         "T4-delock-s0")}
+    assert jobs["T6-delock-s0"]["training"] == jobs["T6-delock_no_cpg-s0"]["training"]
+    assert jobs["T6-delock_no_cpg-s0"]["shared_training"] and jobs["T4-delock-s0"]["shared_training"]
+    assert not jobs["T4-delock_no_cpg-s0"]["shared_training"]
+    assert jobs["T6-sft-s0"]["training"] == jobs["T6-retain-s0"]["training"] != jobs["T6-delock-s0"]["training"]
+    a, b = (TinyVLA.from_pretrained(out / "runs" / n / "model").state_dict() for n in ("T6-delock-s0", "T6-delock_no_cpg-s0"))
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    sft = TinyVLA.from_pretrained(out / "runs" / "T6-sft-s0" / "model").state_dict()
+    ft = TinyVLA.from_pretrained(out / "runs" / "T6-retain-s0" / "model_finetuned").state_dict()
+    assert all(torch.equal(sft[k], ft[k]) for k in sft)
+    assert json.loads((out / "runs" / "T6-delock_no_cpg-s0" / "metadata.json").read_text())["recipe"] == "delock_no_cpg"
     for fig in ("analysis_attention_T3.png", "analysis_counterfactual_T7.png", "analysis_meter_vs_success.png"):
         assert (out / fig).stat().st_size > 0
     # resuming skips finished jobs and rewrites the same table

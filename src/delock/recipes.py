@@ -46,6 +46,14 @@ class Recipe:
         if any(not 0.0 <= a <= 1.0 for a in self.merge_alphas):
             raise ValueError(f"merge alphas must lie in [0, 1], got {self.merge_alphas}")
 
+    @property
+    def training(self) -> str:
+        """What post-training does, inference aside. Recipes with the same value train the same
+        model from the same seed and data (delock and delock_no_cpg; sft and retain), so a
+        benchmark run trains it once and evaluates it once per recipe."""
+        return "-".join((f"vision_{self.vision}", self.adapter, *(["broad"] if self.broad_data else []),
+                         *(["sf"] if self.spatial_forcing else [])))
+
 
 RECIPES: dict[str, Recipe] = {r.name: r for r in (
     Recipe("sft", "plain supervised fine-tuning of every weight", vision="train", adapter="full", cpg=False),

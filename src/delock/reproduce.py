@@ -6,6 +6,12 @@ on test seeds and writes jobs/<task>-<recipe>-s<seed>.json atomically; a job who
 exists is skipped, so an interrupted run resumes and shards (`--shard i/n`) on several
 machines merge by copying their jobs/ folders together and running `--report-only`.
 
+Recipes that differ only at inference train the same model (delock / delock_no_cpg: CPG on or
+off; sft / retain: merged afterwards or not), and a λ-sweep run at the chosen λ is the
+delock training of seed 0. Each such training runs once, into trainings/<name>/; every job
+copies it to runs/<job>/ with its own metadata, so each job is still one self-contained run.
+Sharding and the worker pool split the run by training, so no two workers train the same one.
+
 Before the main jobs, λ is chosen on validation seeds (delock_no_cpg on `lam_tasks` for each λ of
 `lam_sweep`; every shard computes the same sweep, deterministically).
 """
@@ -13,6 +19,7 @@ Before the main jobs, λ is chosen on validation seeds (delock_no_cpg on `lam_ta
 from __future__ import annotations
 
 import dataclasses
+import shutil
 import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
@@ -118,10 +125,29 @@ class Job:
         return f"lam_sweep/{self.name}.json" if self.lam is not None else f"{self.name}.json"
 
 
+def training_name(job: Job, cfg: ReproduceConfig) -> str:
+    """The training a job evaluates; jobs with the same name share one trained model."""
+    from delock.recipes import get_recipe
+
+    recipe = get_recipe(job.recipe)
+    lam = "" if recipe.vision != "anchored" else f"-lam{(cfg.lam if job.lam is None else job.lam):g}"
+    return f"{job.task}-{recipe.training}{lam}-s{job.seed}"
+
+
+def training_groups(jobs: list[Job], cfg: ReproduceConfig) -> list[list[Job]]:
+    """The jobs grouped by shared training, in first-appearance order."""
+    groups: dict[str, list[Job]] = {}
+    for job in jobs:
+        groups.setdefault(training_name(job, cfg), []).append(job)
+    return list(groups.values())
+
+
 def jobs_for(cfg: ReproduceConfig) -> list[Job]:
+    """This shard's jobs (needs the run's λ: the sharing of trainings depends on it). Shards split
+    the trainings, so a shared training is never repeated on two machines."""
     jobs = [Job(r, t, s) for s in range(cfg.seeds) for t in cfg.tasks for r in cfg.recipes]
     i, n = cfg.shard_index()
-    return jobs[i::n]
+    return [job for group in training_groups(jobs, cfg)[i::n] for job in group]
 
 
 def run_job(job: Job, cfg: ReproduceConfig) -> dict:
@@ -148,21 +174,27 @@ def run_job(job: Job, cfg: ReproduceConfig) -> dict:
         suite = suite_config_for(cfg.suite, base, base_metadata(cfg.base), cfg.base, cfg.sim_workers)
     spec = TASKS[job.task]
     run_dir = Path(cfg.out) / "runs" / job.name
+    train_dir = Path(cfg.out) / "trainings" / training_name(job, cfg)
     train_cfg = TrainConfig(steps=cfg.steps, batch_size=32, lr=1e-3, seed=job.seed,
                             warmup_steps=min(100, cfg.steps // 10),
                             anchor_lambda=(cfg.lam if job.lam is None else job.lam) if recipe.vision == "anchored" else 0.0)
-    # Demo data depends on the training seed too, so seeds differ in data and in optimization.
-    datasets = task_datasets(recipe, job.task, cfg.demos, 1000 * job.seed, suite)
-    meta = {"task": job.task, "trained_prompt": spec.train_prompt, "negative_prompts": [spec.train_prompt],
-            "base": "generalist" if cfg.suite == "tabletop" else str(cfg.base), "demos": cfg.demos,
-            "data_seed": 1000 * job.seed, "suite": cfg.suite}
-    policy = post_train(recipe, base, datasets, train_cfg, run_dir, meta, action_repr, progress=False)
-    meta = read_json(run_dir / "metadata.json")
+    shared = (train_dir / "metadata.json").exists()  # post_train writes it last: the training is complete
+    if not shared:  # an interrupted training resumes from its checkpoint
+        # Demo data depends on the training seed too, so seeds differ in data and in optimization.
+        datasets = task_datasets(recipe, job.task, cfg.demos, 1000 * job.seed, suite)
+        meta = {"task": job.task, "trained_prompt": spec.train_prompt, "negative_prompts": [spec.train_prompt],
+                "base": "generalist" if cfg.suite == "tabletop" else str(cfg.base), "demos": cfg.demos,
+                "data_seed": 1000 * job.seed, "suite": cfg.suite}
+        post_train(recipe, base, datasets, train_cfg, train_dir, meta, action_repr, progress=False)
+    policy = load_policy(train_dir / "model")
+    meta = {**read_json(train_dir / "metadata.json"), "recipe": job.recipe}
+    _copy_run(train_dir, run_dir, policy, meta)
     t_train = time.time() - t0
     if job.lam is not None:  # a λ-sweep job: validation seeds only, every condition
         res = evaluate_policy(policy, meta, EvalConfig(trials=cfg.val_trials, split="validation"))
         out = {"job": dataclasses.asdict(job), "validation": sum(r.successes for r in res) / sum(r.trials for r in res),
                "vision_drift": meta.get("vision_drift"), "total_seconds": round(time.time() - t0, 1),
+               "training": train_dir.name, "shared_training": shared,
                "conditions": [r.to_dict(with_trials=False) for r in res]}
         atomic_write_json(Path(cfg.out) / "jobs" / job.path, out)
         return out
@@ -193,12 +225,26 @@ def run_job(job: Job, cfg: ReproduceConfig) -> dict:
     atomic_write_json(run_dir / "metadata.json", {**meta, "guidance_scale": w, **(
         {"retain_alpha": selection["alpha"]} if "alpha" in selection else {})})
     results = evaluate_policy(policy, meta, EvalConfig(trials=cfg.trials, split="test"), w)
-    out = {"job": dataclasses.asdict(job), "selection": selection, "train_seconds": round(t_train, 1),
+    out = {"job": dataclasses.asdict(job), "selection": selection, "training": train_dir.name,
+           "shared_training": shared, "train_seconds": round(t_train, 1),
            "total_seconds": round(time.time() - t0, 1), "steps": cfg.steps, "lam": train_cfg.anchor_lambda,
            "final_loss": _final_loss(run_dir), "vision_drift": meta.get("vision_drift"),
            "conditions": [r.to_dict() for r in results]}
     atomic_write_json(Path(cfg.out) / "jobs" / job.path, out)
     return out
+
+
+def _copy_run(train_dir: Path, run_dir: Path, policy, meta: dict) -> None:
+    """runs/<job>/: the shared training's logs and adapters, and its model under this job's metadata."""
+    shutil.copytree(train_dir, run_dir, ignore=shutil.ignore_patterns("checkpoint", "model", "metadata.json"),
+                    dirs_exist_ok=True)
+    policy.save_pretrained(run_dir / "model", metadata=meta)
+    atomic_write_json(run_dir / "metadata.json", meta)
+
+
+def _run_group(jobs: list[Job], cfg: ReproduceConfig) -> list[dict]:
+    """The jobs of one shared training, in order (the first trains, the others reuse it)."""
+    return [run_job(job, cfg) for job in jobs]
 
 
 def _final_loss(run_dir: Path) -> float | None:
@@ -249,20 +295,22 @@ def _run_jobs(jobs: list[Job], cfg: ReproduceConfig, out: Path, desc: str) -> No
     from tqdm.auto import tqdm
 
     todo = [j for j in jobs if not (out / "jobs" / j.path).exists()]
-    print(f"{desc}: {len(todo)} jobs to run ({len(jobs) - len(todo)} already done) with {cfg.workers} workers")
+    groups = training_groups(todo, cfg)
+    print(f"{desc}: {len(todo)} jobs to run ({len(jobs) - len(todo)} already done), {len(groups)} trainings, "
+          f"with {cfg.workers} workers")
     bar = tqdm(total=len(todo), desc=desc, unit="job", dynamic_ncols=True)
     if cfg.workers <= 1:
-        for job in todo:
-            run_job(job, cfg)
-            bar.update()
+        for group in groups:
+            _run_group(group, cfg)
+            bar.update(len(group))
     else:
         # one torch thread per worker: on a small machine more threads only contend
         with ProcessPoolExecutor(max_workers=cfg.workers) as pool:
-            futures = {pool.submit(run_job, job, cfg): job for job in todo}
+            futures = {pool.submit(_run_group, group, cfg): group for group in groups}
             for fut in as_completed(futures):
                 fut.result()
-                bar.set_postfix(last=futures[fut].name)
-                bar.update()
+                bar.set_postfix(last=futures[fut][-1].name)
+                bar.update(len(futures[fut]))
     bar.close()
 
 
