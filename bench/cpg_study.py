@@ -26,7 +26,11 @@ def score(results) -> float:
     return sum(r.successes for r in results) / sum(r.trials for r in results)
 
 
-def study(run_dir: Path, trials: int) -> dict:
+def locked_in(results) -> float:
+    return sum(r.locked_in for r in results) / sum(r.trials for r in results)
+
+
+def study(run_dir: Path, trials: int, test_trials: int | None = None) -> dict:
     model, meta = load_run(run_dir)
     names = novel_conditions(meta["task"])
     if not names:
@@ -43,13 +47,15 @@ def study(run_dir: Path, trials: int) -> dict:
                              "locked_in": sum(r.locked_in for r in res) / sum(r.trials for r in res)})
     plain = next(r for r in rows if r["w"] == 1.0)
     best = max(rows, key=lambda r: (r["validation"], -abs(r["w"] - 1.0)))
-    test = EvalConfig(trials=trials, split="test")
-    test_plain = score(evaluate_policy(model, meta, test, 1.0, conditions=names))
-    test_best = score(evaluate_policy(model, meta, test, best["w"], conditions=names,
-                                      interval=INTERVALS[best["interval"]], rescale=best["rescale"]))
+    test = EvalConfig(trials=test_trials or trials, split="test")
+    plain_res = evaluate_policy(model, meta, test, 1.0, conditions=names)
+    best_res = evaluate_policy(model, meta, test, best["w"], conditions=names,
+                               interval=INTERVALS[best["interval"]], rescale=best["rescale"])
     return {"run": str(run_dir), "task": meta["task"], "recipe": meta.get("recipe"), "conditions": names,
-            "sweep": rows, "plain_validation": plain["validation"], "best": best,
-            "test_plain": test_plain, "test_best": test_best}
+            "action_repr": meta.get("action_repr", "absolute"), "sweep": rows,
+            "plain_validation": plain["validation"], "best": best, "test_trials": test.trials,
+            "test_plain": score(plain_res), "test_best": score(best_res),
+            "test_plain_locked_in": locked_in(plain_res), "test_best_locked_in": locked_in(best_res)}
 
 
 def plot(studies: list[dict], path: Path) -> None:
@@ -82,14 +88,15 @@ def plot(studies: list[dict], path: Path) -> None:
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("runs", nargs="+", type=Path)
-    ap.add_argument("--trials", type=int, default=20)
+    ap.add_argument("--trials", type=int, default=20, help="validation trials per configuration")
+    ap.add_argument("--test-trials", type=int, default=None, help="test trials (default: --trials)")
     ap.add_argument("--out", type=Path, default=Path("runs/cpg_study"))
     args = ap.parse_args()
     torch.set_num_threads(1)
     args.out.mkdir(parents=True, exist_ok=True)
     studies = []
     for run in args.runs:
-        s = study(run, args.trials)
+        s = study(run, args.trials, args.test_trials)
         studies.append(s)
         if "best" in s:
             b = s["best"]
@@ -97,12 +104,15 @@ def main() -> None:
                   f"best w={b['w']:g} {b['interval']} rescale={b['rescale']:g}: {b['validation']:.2f} (val) / "
                   f"{s['test_best']:.2f} (test)", flush=True)
     atomic_write_json(args.out / "cpg_study.json", studies)
-    lines = ["| run | plain val | plain test | best config (val) | best val | best test |", "|---|---|---|---|---|---|"]
+    lines = ["| run | actions | plain val | plain test (locked in) | best config (val) | best val | best test (locked in) |",
+             "|---|---|---|---|---|---|---|"]
     for s in studies:
         if "best" in s:
             b = s["best"]
-            lines.append(f"| {s['task']} {s['recipe']} | {s['plain_validation']:.2f} | {s['test_plain']:.2f} | "
-                         f"w={b['w']:g}, {b['interval']}, rescale {b['rescale']:g} | {b['validation']:.2f} | {s['test_best']:.2f} |")
+            lines.append(f"| {s['task']} {s['recipe']} | {s['action_repr']} | {s['plain_validation']:.2f} | "
+                         f"{s['test_plain']:.2f} ({s['test_plain_locked_in']:.2f}) | "
+                         f"w={b['w']:g}, {b['interval']}, rescale {b['rescale']:g} | {b['validation']:.2f} | "
+                         f"{s['test_best']:.2f} ({s['test_best_locked_in']:.2f}) |")
     atomic_write_bytes(args.out / "cpg_study.md", ("\n".join(lines) + "\n").encode())
     plot(studies, args.out / "cpg_study.png")
     print("\n".join(lines))
