@@ -78,6 +78,25 @@ def lockin_table(cells: dict) -> str:
     return markdown_table(sub, "table2", value=locked)
 
 
+def per_seed_table(jobs: list[dict], tasks) -> str:
+    """Novel-prompt successes summed over the run's tasks, one column per training seed: the
+    paired view of a multi-seed run (seed s of every recipe shares its post-training data)."""
+    totals: dict = defaultdict(lambda: [0, 0])
+    for job in jobs:
+        for c in job["conditions"]:
+            if c["task"] in tasks and c["condition"].startswith("novel_") and job["job"]["recipe"] != "pretrained":
+                cell = totals[(job["job"]["recipe"], job["job"]["seed"])]
+                cell[0] += c["successes"]
+                cell[1] += c["trials"]
+    seeds = sorted({s for _, s in totals})
+    recipes = [r for r in RECIPE_ORDER if any(k[0] == r for k in totals)]
+    lines = ["| recipe | " + " | ".join(f"seed {s}" for s in seeds) + " |", "|" + "---|" * (len(seeds) + 1)]
+    for r in recipes:
+        lines.append(f"| {r} | " + " | ".join(f"{totals[(r, s)][0]}/{totals[(r, s)][1]}" if (r, s) in totals else "–"
+                                              for s in seeds) + " |")
+    return "\n".join(lines)
+
+
 def write_report(out: Path, cfg, wall_seconds: float | None = None) -> str:
     out = Path(out)
     jobs = load_jobs(out)
@@ -100,6 +119,8 @@ def write_report(out: Path, cfg, wall_seconds: float | None = None) -> str:
              markdown_table(cells, "table3"),
              "\n## Lock-in: novel-prompt trials that did the trained behaviour instead\n",
              lockin_table(cells),
+             *(["\n## Novel-prompt successes per training seed (summed over the run's tasks)\n",
+                per_seed_table(jobs, cfg.tasks)] if cfg.seeds > 1 else []),
              "\n## Hyperparameters chosen on validation seeds\n",
              lambda_line(out),
              selection_table(jobs)]

@@ -1,0 +1,29 @@
+"""The report's multi-seed views, on hand-built job records."""
+
+from delock.report import collect, markdown_table, per_seed_table
+
+
+def _job(recipe, seed, task, novel, trained, trials=20):
+    return {"job": {"recipe": recipe, "task": task, "seed": seed},
+            "conditions": [{"task": task, "condition": "in_distribution", "successes": trained, "trials": trials,
+                            "locked_in": 0},
+                           {"task": task, "condition": "novel_right", "successes": novel, "trials": trials,
+                            "locked_in": 0}]}
+
+
+def test_per_seed_table_sums_novel_prompts_of_the_run_tasks_per_seed():
+    jobs = [_job("sft", 0, "T6", 1, 19), _job("sft", 1, "T6", 3, 18), _job("delock", 0, "T6", 12, 17),
+            _job("delock", 1, "T6", 15, 20), _job("delock", 0, "T5", 7, 20),
+            _job("pretrained", 0, "T6", 20, 20)]
+    table = per_seed_table(jobs, tasks=("T5", "T6"))
+    assert "| recipe | seed 0 | seed 1 |" in table
+    assert "| sft | 1/20 | 3/20 |" in table
+    assert "| delock | 19/40 | 15/20 |" in table  # T5 only ran on seed 0
+    assert "pretrained" not in table
+    assert "| delock | 12/20 | 15/20 |" in per_seed_table(jobs, tasks=("T6",))
+
+
+def test_cells_of_several_seeds_are_mean_and_range():
+    jobs = [_job("sft", 0, "T6", 1, 19), _job("sft", 1, "T6", 4, 18), _job("sft", 2, "T6", 4, 20)]
+    table = markdown_table(collect(jobs), "table2")
+    assert "| sft | 3.0/20 (1–4) |" in table
