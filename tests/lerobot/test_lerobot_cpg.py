@@ -45,8 +45,11 @@ def test_w0_is_sampling_with_the_negative_prompt(tiny_models, kind):
     neg_batch = pre({**raw, "task": [NEG] * 3})
     stock_neg = policy.predict_action_chunk(neg_batch, noise=noise)
     guided = predict_action_chunk(policy, batch, _guidance(0.0), negs, noise=noise)
-    assert torch.equal(guided, stock_neg)
-    assert not torch.equal(guided, policy.predict_action_chunk(batch, noise=noise))
+    # w = 0 is the negative's velocity exactly, but computed in the stacked 2B batch: BLAS may pick
+    # another kernel for that batch shape (it does on some CPUs), so the match is to float rounding,
+    # far below what the prompt changes.
+    torch.testing.assert_close(guided, stock_neg, atol=1e-5, rtol=1e-5)
+    assert (guided - policy.predict_action_chunk(batch, noise=noise)).abs().max() > 1e-3
 
 
 @pytest.mark.parametrize("kind", KINDS)
@@ -93,7 +96,7 @@ def test_guidance_interval_runs_the_positive_alone_outside_it(tiny_models):
     out = predict_action_chunk(policy, batch, early, negs, noise=noise, num_steps=1)
     # one step at t = 1 inside the interval: w = 0 there, i.e. the negative prompt's chunk
     a_neg = policy.predict_action_chunk(pre({**raw, "task": [NEG] * 2}), noise=noise, num_steps=1)
-    assert torch.equal(out, a_neg)
+    torch.testing.assert_close(out, a_neg, atol=1e-5, rtol=1e-5)  # stacked batch: see the w = 0 test
     ten = predict_action_chunk(policy, batch, early, negs, noise=noise)
     stock = policy.predict_action_chunk(batch, noise=noise)
     full = predict_action_chunk(policy, batch, _guidance(0.0), negs, noise=noise)

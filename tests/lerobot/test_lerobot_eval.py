@@ -86,8 +86,10 @@ def test_chunk_policy_w1_is_stock_and_w0_is_the_trained_prompt(run):
     w1 = lerobot_chunk_policy(lr, g(1.0))(obs, prompts, step)
     assert w1.shape == (2, lr.policy.config.chunk_size, 3) and w1.dtype == np.float32
     np.testing.assert_array_equal(w1, _stock(lr, obs, prompts, step))
-    np.testing.assert_array_equal(lerobot_chunk_policy(lr, g(0.0))(obs, prompts, step),
-                                  _stock(lr, obs, [trained] * 2, step))
+    # w = 0: the trained prompt's chunk, to float rounding (its velocity comes from the stacked
+    # 2B batch, whose BLAS kernel may differ from the stock call's on some CPUs)
+    np.testing.assert_allclose(lerobot_chunk_policy(lr, g(0.0))(obs, prompts, step),
+                               _stock(lr, obs, [trained] * 2, step), atol=1e-5, rtol=1e-5)
     # one Euler step: a = ε − v, and the unnormaliser is affine, so a_w = a⁻ + w·(a⁺ − a⁻) in closed form
     a_pos, a_neg = _stock(lr, obs, prompts, step, 1), _stock(lr, obs, [trained] * 2, step, 1)
     w2 = lerobot_chunk_policy(lr, g(2.0), flow_steps=1)(obs, prompts, step)

@@ -104,7 +104,9 @@ def test_w0_is_the_negative_prompt_and_w2_is_guided(pair):
     neg_batch = pre({**raw, "task": [NEG] * 3})
     try:
         plugin.config.guidance_scale = 0.0
-        assert torch.equal(plugin.predict_action_chunk(batch, noise=noise), stock.predict_action_chunk(neg_batch, noise=noise))
+        # to float rounding: the negative's rows run in the stacked 2B batch (another BLAS kernel on some CPUs)
+        torch.testing.assert_close(plugin.predict_action_chunk(batch, noise=noise),
+                                   stock.predict_action_chunk(neg_batch, noise=noise), atol=1e-5, rtol=1e-5)
         plugin.config.guidance_scale = 2.0
         # one Euler step: a_w = a⁻ + w·(a⁺ − a⁻) in closed form
         a_pos = stock.predict_action_chunk(batch, noise=noise, num_steps=1)

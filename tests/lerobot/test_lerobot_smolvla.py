@@ -58,28 +58,30 @@ def test_w1_is_the_stock_sampler_exactly(smolvla):
     assert torch.equal(predict_action_chunk(policy, batch, GuidanceConfig(), noise=noise), stock)
 
 
-def test_w0_is_sampling_with_a_longer_negative_exactly(smolvla):
+def test_w0_is_sampling_with_a_longer_negative(smolvla):
     # τ⁻ longer than τ⁺: the stacked batch has τ⁻'s own length, only τ⁺'s rows are re-padded.
     policy, pre, raw, batch, noise = _inputs(smolvla, SHORT)
     negs = negative_tokens(pre, raw, [LONG])
     assert negs[0][0].shape[1] > batch[TOKENS].shape[1]
     stock_neg = policy.predict_action_chunk(pre({**raw, "task": [LONG] * 3}), noise=noise)
     guided = predict_action_chunk(policy, batch, _g(0.0, LONG), negs, noise=noise)
-    assert torch.equal(guided, stock_neg)
+    # to float rounding: the negative's rows run in the stacked 2B batch, and BLAS may pick another
+    # kernel for that shape (it does on some CPUs); a prompt changes the chunk by far more (below)
+    torch.testing.assert_close(guided, stock_neg, atol=1e-5, rtol=1e-5)
     assert (guided - policy.predict_action_chunk(batch, noise=noise)).abs().max() > 1e-3
 
 
-def test_w0_with_a_shorter_negative_is_the_padded_negative_exactly(smolvla):
+def test_w0_with_a_shorter_negative_is_the_padded_negative(smolvla):
     # τ⁻ shorter than τ⁺: its rows are right-padded to τ⁺'s length in the stacked batch. Guided w = 0
-    # is the stock sampler on the negative padded the same way, bit for bit (same masks, positions,
-    # cache: nothing differs but the padding).
+    # is the stock sampler on the negative padded the same way (same masks, positions, cache: nothing
+    # differs but the padding), to the rounding of the stacked batch's kernel (see the test above).
     policy, pre, raw, batch, noise = _inputs(smolvla, LONG)
     negs = negative_tokens(pre, raw, [SHORT])
     neg_batch = pre({**raw, "task": [SHORT] * 3})
     assert neg_batch[TOKENS].shape[1] < batch[TOKENS].shape[1]
     guided = predict_action_chunk(policy, batch, _g(0.0, SHORT), negs, noise=noise)
     stock_padded = policy.predict_action_chunk(_padded(neg_batch, batch[TOKENS].shape[1]), noise=noise)
-    assert torch.equal(guided, stock_padded)
+    torch.testing.assert_close(guided, stock_padded, atol=1e-5, rtol=1e-5)
     # Against the unpadded negative the gap is float re-association only: the pads are masked
     # (probability exactly 0, real tokens' position ids unchanged), but every attention softmax
     # sum and probs·V product runs over more keys, so float32 rounding differs by a few ulps;
@@ -91,7 +93,7 @@ def test_w0_with_a_shorter_negative_is_the_padded_negative_exactly(smolvla):
     torch.testing.assert_close(stock_padded, stock_neg, atol=1e-5, rtol=1e-5)
 
 
-def test_w0_is_exact_when_prompts_pad_to_max_length(smolvla):
+def test_w0_needs_no_repadding_when_prompts_pad_to_max_length(smolvla):
     # pad_language_to="max_length" (as pi0/pi0.5 tokenize) gives every prompt one length: no re-padding.
     from lerobot.policies.factory import make_pre_post_processors
 
@@ -105,7 +107,8 @@ def test_w0_is_exact_when_prompts_pad_to_max_length(smolvla):
     negs = negative_tokens(pre, raw, [SHORT])
     assert negs[0][0].shape == batch[TOKENS].shape
     stock_neg = policy.predict_action_chunk(pre({**raw, "task": [SHORT] * 2}), noise=noise)
-    assert torch.equal(predict_action_chunk(policy, batch, _g(0.0, SHORT), negs, noise=noise), stock_neg)
+    torch.testing.assert_close(predict_action_chunk(policy, batch, _g(0.0, SHORT), negs, noise=noise), stock_neg,
+                               atol=1e-5, rtol=1e-5)  # stacked batch: see the longer-negative test
 
 
 @pytest.mark.parametrize("pos, neg", [(SHORT, LONG), (LONG, SHORT)])

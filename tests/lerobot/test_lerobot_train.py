@@ -130,4 +130,5 @@ def test_merged_export_loads_in_stock_lerobot_and_cpg_holds(posttrained):
     g = lambda w: GuidanceConfig(scale=w, negative_prompts=(demos.prompts[0],))  # noqa: E731
     assert torch.equal(predict_action_chunk(merged, pos_batch, g(1.0), negs, noise=noise),
                        merged.predict_action_chunk(pos_batch, noise=noise))
-    assert torch.equal(predict_action_chunk(merged, pos_batch, g(0.0), negs, noise=noise), stock)
+    torch.testing.assert_close(predict_action_chunk(merged, pos_batch, g(0.0), negs, noise=noise), stock,
+                               atol=1e-5, rtol=1e-5)  # the stacked 2B batch may round differently
