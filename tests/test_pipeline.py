@@ -62,7 +62,8 @@ def test_reproduce_writes_complete_tables(generalist, tmp_path):
     sft = TinyVLA.from_pretrained(out / "runs" / "T6-sft-s0" / "model").state_dict()
     ft = TinyVLA.from_pretrained(out / "runs" / "T6-retain-s0" / "model_finetuned").state_dict()
     assert all(torch.equal(sft[k], ft[k]) for k in sft)
-    assert json.loads((out / "runs" / "T6-delock_no_cpg-s0" / "metadata.json").read_text())["recipe"] == "delock_no_cpg"
+    run_meta = json.loads((out / "runs" / "T6-delock_no_cpg-s0" / "metadata.json").read_text())
+    assert run_meta["recipe"] == "delock_no_cpg" and run_meta["base"] == str(generalist)  # not the shipped one
     for fig in ("analysis_attention_T3.png", "analysis_counterfactual_T7.png", "analysis_meter_vs_success.png"):
         assert (out / fig).stat().st_size > 0
     # resuming skips finished jobs and rewrites the same table

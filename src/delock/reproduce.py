@@ -157,7 +157,7 @@ def run_job(job: Job, cfg: ReproduceConfig) -> dict:
     from delock.backends.tiny import TinyVLA
     from delock.evaluate import EvalConfig, evaluate_policy, novel_conditions, pick_best, sweep_guidance
     from delock.merge import interpolate_state_dicts
-    from delock.posttrain import base_metadata, load_policy, post_train, suite_config_for, task_datasets
+    from delock.posttrain import GENERALIST, base_metadata, load_policy, post_train, suite_config_for, task_datasets
     from delock.recipes import get_recipe
     from delock.suites.spec import TASKS
     from delock.suites.tabletop import SuiteConfig
@@ -183,7 +183,7 @@ def run_job(job: Job, cfg: ReproduceConfig) -> dict:
         # Demo data depends on the training seed too, so seeds differ in data and in optimization.
         datasets = task_datasets(recipe, job.task, cfg.demos, 1000 * job.seed, suite)
         meta = {"task": job.task, "trained_prompt": spec.train_prompt, "negative_prompts": [spec.train_prompt],
-                "base": "generalist" if cfg.suite == "tabletop" else str(cfg.base), "demos": cfg.demos,
+                "base": "generalist" if Path(cfg.base) == GENERALIST else str(cfg.base), "demos": cfg.demos,
                 "data_seed": 1000 * job.seed, "suite": cfg.suite}
         post_train(recipe, base, datasets, train_cfg, train_dir, meta, action_repr, progress=False)
     policy = load_policy(train_dir / "model")
