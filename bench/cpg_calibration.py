@@ -43,11 +43,10 @@ def calibrate(out: Path, reference: Path | None, episodes: int) -> list[dict]:
         steer = float(np.nanmean(s))
         grid = sorted(float(k) for k in sweep)
         w_hat = float(np.clip(1.0 / steer, 1.0, max(grid))) if steer > 0 else max(grid)
-        chosen = job["selection"]["guidance_scale"]
+        chosen, w_grid = job["selection"]["guidance_scale"], nearest(grid, w_hat)
         rows.append({"job": path.stem, "action_repr": ck.action_repr, "steerability": steer, "w_hat": w_hat,
-                     "w_hat_grid": nearest(grid, w_hat), "chosen_w": chosen,
-                     "val_plain": sweep["1"], "val_chosen": sweep[f"{chosen:g}"],
-                     "val_w_hat": sweep[f"{nearest(grid, w_hat):g}"]})
+                     "w_hat_grid": w_grid, "chosen_w": chosen, "val_plain": sweep["1"],
+                     "val_chosen": sweep[f"{chosen:g}"], "val_w_hat": sweep[f"{w_grid:g}"]})
         r = rows[-1]
         print(f"{r['job']}: s = {steer:.2f}, ŵ = {w_hat:.2f} (grid {r['w_hat_grid']:g}), chosen w = {chosen:g}; "
               f"validation {r['val_plain']:.2f} at w=1, {r['val_w_hat']:.2f} at ŵ, {r['val_chosen']:.2f} at chosen",

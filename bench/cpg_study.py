@@ -44,7 +44,7 @@ def study(run_dir: Path, trials: int, test_trials: int | None = None) -> dict:
                     continue  # w = 1 is plain sampling whatever the interval and rescale
                 res = evaluate_policy(model, meta, val, w, conditions=names, interval=interval, rescale=phi)
                 rows.append({"interval": label, "rescale": phi, "w": w, "validation": score(res),
-                             "locked_in": sum(r.locked_in for r in res) / sum(r.trials for r in res)})
+                             "locked_in": locked_in(res)})
     plain = next(r for r in rows if r["w"] == 1.0)
     best = max(rows, key=lambda r: (r["validation"], -abs(r["w"] - 1.0)))
     test = EvalConfig(trials=test_trials or trials, split="test")
