@@ -116,3 +116,28 @@ def test_pretrain_on_tabletop_trains_the_grounding_head(tmp_path):
         PretrainConfig(suite="libero", instructions_per_scene=2)
     assert PretrainConfig(suite="libero").instructions_per_scene == 1  # LIBERO's default stays valid
     assert PretrainConfig().instructions_per_scene == 2
+    with pytest.raises(ValueError, match="recovery_share"):
+        PretrainConfig(recovery_share=-0.1)
+    with pytest.raises(ValueError, match="tabletop suite only"):
+        PretrainConfig(suite="libero", recovery_share=0.5)
+
+
+def test_pretrain_continues_from_a_checkpoint_and_refuses_another_config(tmp_path):
+    """`--init` starts from the given weights (the first logged loss is the checkpoint's, not a
+    scratch model's); a checkpoint of another size cannot be continued."""
+    from delock.cli import main
+
+    args = ["pretrain", "--episodes", "4", "--steps", "3", "--batch-size", "4", "--warmup-steps", "1"]
+    main([*args, "--size", "debug", "--out", str(tmp_path / "a")])
+    start = TinyVLA.from_pretrained(tmp_path / "a" / "model")
+    main([*args, "--size", "debug", "--recovery-share", "1.0", "--init", str(tmp_path / "a" / "model"),
+          "--lr", "1e-9", "--out", str(tmp_path / "b")])
+    cont = TinyVLA.from_pretrained(tmp_path / "b" / "model")
+    for (name, p), q in zip(start.state_dict().items(), cont.state_dict().values()):
+        torch.testing.assert_close(p, q, atol=1e-5, rtol=0, msg=name)  # lr 1e-9: the weights carried over
+    scratch = TinyVLA(start.cfg).state_dict()
+    assert any(not torch.allclose(scratch[k], v) for k, v in cont.state_dict().items())
+    meta = json.loads((tmp_path / "b" / "model" / "metadata.json").read_text())["pretrain"]
+    assert meta["recovery_share"] == 1.0 and meta["init"].endswith("model")
+    with pytest.raises(ValueError, match="model config differs"):
+        main([*args, "--init", str(tmp_path / "a" / "model"), "--out", str(tmp_path / "c")])  # base size

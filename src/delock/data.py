@@ -38,7 +38,7 @@ from delock import __version__
 from delock.suites import spec
 from delock.suites.tabletop.config import SuiteConfig
 from delock.suites.tabletop.env import ACTION_DIM, SOURCES, STATE_DIM, VARIANT_STRIDE, TabletopEnv
-from delock.suites.tabletop.expert import commands_to_actions, expert_commands
+from delock.suites.tabletop.expert import SLIP_PHASES, commands_to_actions, expert_commands, slip_grip
 
 FORMAT_VERSION = 1
 ACTION_REPRS = ("delta", "absolute")
@@ -264,6 +264,23 @@ class _Columns:
         return {n: a[: self.size] for n, a in self.arrays.items()}
 
 
+def _slip_plan(env: TabletopEnv, seeds: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per episode, from its seed: which slip (index into SLIP_PHASES; pre-training only, armed
+    with probability `pretrain_recovery`, the four kinds equally likely), how far short of the
+    tolerance an early slip happens (0.05-0.30 table units), and for how many steps it may slip
+    (early: once; late: 1-3 steps)."""
+    n = env.num_envs
+    share = env.config.pretrain_recovery if env.source == "pretrain" else 0.0
+    if share <= 0.0:
+        return np.zeros(n, dtype=int), np.zeros(n), np.zeros(n, dtype=int)
+    draws = np.array([np.random.default_rng(np.random.SeedSequence([int(s), 0x5119])).uniform(size=4) for s in seeds])
+    phase = np.minimum((draws[:, 1] * len(SLIP_PHASES)).astype(int), len(SLIP_PHASES) - 1)
+    reach = env.config.max_step * (0.5 + 2.5 * draws[:, 2])
+    late = np.char.startswith(np.asarray(SLIP_PHASES)[phase], "late")
+    budget = np.where(late, 1 + (draws[:, 3] * 3).astype(int), 1) * (draws[:, 0] < share)
+    return phase, reach, budget
+
+
 def _rollout_batch(env: TabletopEnv, seeds: np.ndarray, condition, rng: np.random.Generator,
                    scratch: dict[str, np.ndarray]) -> list[dict]:
     """Run the expert on one batch. Frames go to `scratch` (time-major: env i's step t at [t, i],
@@ -276,19 +293,25 @@ def _rollout_batch(env: TabletopEnv, seeds: np.ndarray, condition, rng: np.rando
         scratch |= {f"image_masks_{c}": np.empty((horizon, n), bool) for c in obs["image_masks"]}
         scratch |= {k: np.empty((horizon, n, 3), np.float32) for k in _FRAME_KEYS}
         scratch["grounding"] = np.empty((horizon, n, 4), np.float32)
+    phase, reach, budget = _slip_plan(env, seeds)
+    slipped = np.zeros(n, dtype=bool)
     t = 0
     while not env.done.all():  # every live env is at step t: all episodes started together
         live = np.flatnonzero(~env.done)
         disp, grip = expert_commands(env, rng)
         delta = commands_to_actions(env, disp, grip, "delta")
         absolute = commands_to_actions(env, disp, grip, "absolute")
+        executed, slips = slip_grip(env, disp, grip, phase, reach, (budget > 0) & ~env.done)
+        budget -= slips
+        slipped |= slips
         for c in obs["images"]:
             scratch[f"images_{c}"][t, live] = obs["images"][c][live]
             scratch[f"image_masks_{c}"][t, live] = obs["image_masks"][c][live]
         for k, v in zip(_FRAME_KEYS, (obs["state"], delta, absolute)):
             scratch[k][t, live] = v[live]
         scratch["grounding"][t, live] = env.goal_points()[live]
-        obs, _, _, _, info = env.step(delta if env.config.action_repr == "delta" else absolute)
+        # The recorded actions are the expert's; a slip changes only the executed gripper.
+        obs, _, _, _, info = env.step(commands_to_actions(env, disp, executed))
         t += 1
     out = []
     for i, sc in enumerate(env.scenes):
@@ -298,7 +321,8 @@ def _rollout_batch(env: TabletopEnv, seeds: np.ndarray, condition, rng: np.rando
             "arrays": {k: a[:length, i] for k, a in scratch.items()},
             "meta": {"seed": int(seeds[i]), "prompt": sc.prompt, "family": sc.family, "cameras": list(sc.cameras),
                      "condition": None if env.condition is None else env.condition.name,
-                     "acted_on": info["acted_on"][i], "length": length},
+                     "acted_on": info["acted_on"][i], "length": length,
+                     "slip": SLIP_PHASES[phase[i]] if slipped[i] else None},
         })
     return out
 

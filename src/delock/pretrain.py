@@ -54,6 +54,8 @@ class PretrainConfig:
     grounding_weight: float = 5.0  # weight of the grounding loss where the data has labels (0: flow loss only)
     first_frame_share: float = 0.25  # share of each batch at episodes' first frames (the decision frames)
     instructions_per_scene: int | None = None  # tabletop: each scene under this many instructions (None: 2; LIBERO 1)
+    recovery_share: float = 0.0    # tabletop: share of episodes with one executed gripper slip and its recovery
+    init: Path | None = None       # start from this checkpoint (same model config) instead of from scratch
 
     def __post_init__(self) -> None:
         if self.grounding_weight < 0:
@@ -66,6 +68,10 @@ class PretrainConfig:
             raise ValueError(f"instructions_per_scene must be in [1, 4], got {self.instructions_per_scene}")
         if self.suite != "tabletop" and self.instructions_per_scene != 1:
             raise ValueError("instructions_per_scene applies to the tabletop suite only")
+        if not 0.0 <= self.recovery_share <= 1.0:
+            raise ValueError(f"recovery_share must be in [0, 1], got {self.recovery_share}")
+        if self.suite != "tabletop" and self.recovery_share > 0:
+            raise ValueError("recovery_share applies to the tabletop suite only")
 
 
 def vocabulary(prompts) -> tuple[str, ...]:
@@ -117,7 +123,7 @@ def run(cfg: PretrainConfig) -> Path:
     torch.manual_seed(cfg.seed)
     t0 = time.time()
     extra = ({"workers": cfg.sim_workers} if cfg.suite == "libero"
-             else {"pretrain_instructions": cfg.instructions_per_scene})
+             else {"pretrain_instructions": cfg.instructions_per_scene, "pretrain_recovery": cfg.recovery_share})
     suite_config = registry.suite_config(cfg.suite, image_size=cfg.image_size, action_repr=cfg.action_repr, **extra)
     print(f"generating {cfg.episodes} {cfg.suite} pre-training episodes (seed {cfg.data_seed}) ...")
     data = registry.generate_demos(cfg.suite, "pretrain", cfg.episodes, cfg.data_seed, suite_config)
@@ -130,6 +136,12 @@ def run(cfg: PretrainConfig) -> Path:
     model_cfg = TinyVLAConfig.preset(cfg.size, words=words, **data_shapes(data),
                                      grounding_dim=data.grounding.shape[1] if grounded else 0)
     model = TinyVLA(model_cfg)
+    if cfg.init is not None:
+        start = TinyVLA.from_pretrained(cfg.init)
+        if start.cfg != model_cfg:
+            raise ValueError(f"--init {cfg.init}: its model config differs from the one these data and --size give "
+                             "(another vocabulary, size or camera set); it cannot be continued on them")
+        model = start
     train_cfg = TrainConfig(steps=cfg.steps, batch_size=cfg.batch_size, lr=cfg.lr, warmup_steps=cfg.warmup_steps,
                             seed=cfg.seed, log_every=50, checkpoint_every=1000, schedule="cosine")
     out = Path(cfg.out)

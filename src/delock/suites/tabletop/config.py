@@ -27,6 +27,9 @@ class SuiteConfig:
     pretrain_instructions: how many times each pre-training scene is recorded, each time with
         another of its instructions (the same layout, another object or target named), so that
         the words are all that tells the episodes apart; 1 records each scene once.
+    pretrain_recovery: share of pre-training episodes with one gripper slip executed (not
+        recorded): a grasp or a release too early or too late, then the expert's recovery
+        (`expert.slip_grip`). Benchmark demos (post-training data) never slip.
     """
 
     image_size: int = 64
@@ -37,6 +40,7 @@ class SuiteConfig:
     wrist_ahead: float = 0.25
     pretrain_task_mix: float = 0.5
     pretrain_instructions: int = 1
+    pretrain_recovery: float = 0.0
 
     def __post_init__(self) -> None:
         if not isinstance(self.image_size, int) or not 16 <= self.image_size <= 256:
@@ -55,3 +59,5 @@ class SuiteConfig:
             raise ValueError(f"pretrain_task_mix must be in [0, 1], got {self.pretrain_task_mix!r}")
         if not isinstance(self.pretrain_instructions, int) or not 1 <= self.pretrain_instructions <= 4:
             raise ValueError(f"pretrain_instructions must be an int in [1, 4], got {self.pretrain_instructions!r}")
+        if not 0.0 <= self.pretrain_recovery <= 1.0:
+            raise ValueError(f"pretrain_recovery must be in [0, 1], got {self.pretrain_recovery!r}")

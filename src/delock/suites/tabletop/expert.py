@@ -11,6 +11,12 @@ max_step), a curved approach (heading turned by up to 0.35 rad, a spiral that st
 grasp and release points off-centre (within a third of the object's radius, 0.05 of the
 target), how far a door is opened (1.0-1.15 rad; open counts from 0.9). Per step: Gaussian
 jitter of 10% of max_step on every move.
+
+`slip_grip` perturbs what is *executed*, never what is recorded (DART-style recovery data): per
+armed episode one grasp or release too early (short of the object or target) or too late (held
+open on arriving, held closed at the target), so that the demos show the states a policy's own
+mistimed gripper leads to (closed on nothing, the object dropped beside its target, the hand open
+over the object) and the expert's way out of them.
 """
 
 from __future__ import annotations
@@ -20,6 +26,7 @@ import weakref
 import numpy as np
 
 from delock.suites.tabletop.env import NO_GOAL, OPEN, PLACE, STACK, TabletopEnv
+from delock.suites.tabletop.world import HANDLE_TOL, STACK_TOL
 
 _NOISE = 0.1
 _STYLE: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
@@ -125,3 +132,49 @@ def expert_actions(env: TabletopEnv, rng: np.random.Generator, target: str = "pr
     """The expert's actions (n, 3) in the env's action representation, for the current state."""
     disp, grip = expert_commands(env, rng, target)
     return commands_to_actions(env, disp, grip)
+
+
+SLIP_PHASES: tuple[str, ...] = ("early_grasp", "early_release", "late_grasp", "late_release")
+
+
+def slip_grip(env: TabletopEnv, disp: np.ndarray, grip: np.ndarray, phase: np.ndarray, reach: np.ndarray,
+              armed: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The gripper command to execute (n,) and which rows slip now (n,) bool.
+
+    Early slips toggle the gripper where the expert would not yet: "early_grasp" closes when the
+    end-effector lands (after `disp`) outside the goal object's grasp radius (the door knob's
+    tolerance) but within `reach` of it; "early_release" opens while carrying the goal's object
+    outside the fixture's (base block's) tolerance but within `reach` of it. Late slips keep the
+    gripper as it is where the expert toggles it: "late_grasp" stays open on arriving at the
+    object or knob, "late_release" stays closed on arriving where the object goes. Rows not armed,
+    or armed but not at their moment, execute `grip` unchanged. Doors have no release slips.
+    """
+    n = env.num_envs
+    r = np.arange(n)
+    kind, obj, tgt = env.goal[:, 0], np.maximum(env.goal[:, 1], 0), np.maximum(env.goal[:, 2], 0)
+    ee = env.ee + disp
+    pick = (kind == PLACE) | (kind == STACK)
+    door = kind == OPEN
+    k = np.minimum(tgt, env.door_angle.shape[1] - 1)
+    carrying = pick & (env.held_obj == obj)
+    reaching = ~env.grip_closed & (pick & (env.held_obj != obj) | door & (env.held_door != k))
+    # Early grasp: the hand is open and short of the object's grasp radius (or the knob's tolerance).
+    d_obj = np.linalg.norm(env.obj_pos[r, obj] - ee, axis=-1)
+    d_knob = np.linalg.norm(env.handle_pos()[r, k] - ee, axis=-1)
+    tol_grasp = np.where(door, HANDLE_TOL, env.obj_radius[r, obj])
+    d_grasp = np.where(door, d_knob, d_obj)
+    early_grasp = reaching & (d_grasp > tol_grasp) & (d_grasp <= tol_grasp + reach)
+    # Early release: carrying the goal's object, short of the fixture's tolerance or the base block's.
+    fix = np.minimum(tgt, env.fix_pos.shape[1] - 1)
+    base = np.minimum(tgt, env.obj_pos.shape[1] - 1)
+    dest = np.where((kind == PLACE)[:, None], env.fix_pos[r, fix], env.obj_pos[r, base])
+    tol_release = np.where(kind == PLACE, env.fix_tol[r, fix], STACK_TOL)
+    d_dest = np.linalg.norm(dest - ee, axis=-1)
+    early_release = carrying & (d_dest > tol_release) & (d_dest <= tol_release + reach)
+    late_grasp = reaching & (grip > 0)
+    late_release = carrying & env.grip_closed & (grip <= 0)
+    moment = np.select([phase == i for i in range(len(SLIP_PHASES))],
+                       [early_grasp, early_release, late_grasp, late_release], default=False)
+    slips = armed & moment
+    forced = np.choose(phase, [1.0, -1.0, -1.0, 1.0])
+    return np.where(slips, forced, grip), slips
