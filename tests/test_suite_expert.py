@@ -4,7 +4,9 @@ import numpy as np
 import pytest
 
 from delock.suites import TASKS
+from delock.data import generate_demos
 from delock.suites.tabletop import SuiteConfig, TabletopEnv, expert_actions
+from delock.suites.tabletop.expert import slip_grip
 
 N = 300
 CASES = [(tid, c.name) for tid, t in TASKS.items() for c in t.conditions()] + [("pretrain", None)]
@@ -37,3 +39,115 @@ def test_demos_differ_between_episodes_and_noise_draws():
     b, _ = path(list(range(40)), 1)
     assert not np.allclose(a, b)  # per-step jitter
     assert len(set(steps.tolist())) > 5  # per-episode speed and path variation
+
+
+def _slip(env, armed=True, phase=0, reach=0.2):
+    n = env.num_envs
+    return slip_grip(env, np.zeros((n, 2)), np.full(n, -1.0), np.full(n, phase), np.full(n, reach), np.full(n, armed))
+
+
+def test_a_grasp_slip_closes_only_short_of_the_objects_radius_and_within_reach():
+    env = TabletopEnv("T4", 3)
+    env.reset([0, 1, 2])
+    r, obj = np.arange(3), env.goal[:, 1]
+    radius = env.obj_radius[r, obj]
+    gap = radius + np.array([0.05, -0.02, 0.5])  # short of the radius, inside it, beyond reach
+    env.ee = env.obj_pos[r, obj] - np.stack([gap, np.zeros(3)], axis=1)
+    executed, slips = _slip(env)
+    assert slips.tolist() == [True, False, False] and executed.tolist() == [1.0, -1.0, -1.0]
+    executed, slips = _slip(env, armed=False)
+    assert not slips.any() and (executed == -1.0).all()
+    executed, slips = _slip(env, phase=1)  # a release slip needs the object in hand
+    assert not slips.any()
+    # a late grasp keeps the hand open where the expert closes it (arrived: grip +1)
+    env.ee = env.obj_pos[r, obj].copy()
+    executed, slips = slip_grip(env, np.zeros((3, 2)), np.array([1.0, 1.0, -1.0]), np.full(3, 2), np.zeros(3),
+                                np.array([True, False, True]))
+    assert slips.tolist() == [True, False, False] and executed.tolist() == [-1.0, 1.0, -1.0]
+
+
+def test_a_release_slip_opens_only_while_carrying_short_of_the_target():
+    env = TabletopEnv("T4", 2)
+    env.reset([0, 1])
+    r, obj, fix = np.arange(2), env.goal[:, 1], env.goal[:, 2]
+    env.held_obj[:] = obj
+    env.grip_closed[:] = True
+    gap = env.fix_tol[r, fix] + np.array([0.05, -0.02])
+    env.ee = env.fix_pos[r, fix] - np.stack([gap, np.zeros(2)], axis=1)
+    executed, slips = slip_grip(env, np.zeros((2, 2)), np.ones(2), np.ones(2, int), np.full(2, 0.2), np.ones(2, bool))
+    assert slips.tolist() == [True, False] and executed.tolist() == [-1.0, 1.0]
+    # a late release keeps the hand closed where the expert opens it (grip -1)
+    executed, slips = slip_grip(env, np.zeros((2, 2)), np.array([-1.0, 1.0]), np.full(2, 3), np.zeros(2), np.ones(2, bool))
+    assert slips.tolist() == [True, False] and executed.tolist() == [1.0, 1.0]
+
+
+def test_recovery_demos_show_the_slipped_states_and_the_experts_way_out():
+    cfg = SuiteConfig(pretrain_recovery=1.0, pretrain_instructions=2)
+    ds = generate_demos("pretrain", 80, seed=0, config=cfg, batch_size=40)
+    kinds = [e["slip"] for e in ds.episodes]
+    assert all(kinds.count(k) >= 5 for k in ("early_grasp", "early_release", "late_grasp", "late_release"))
+    on_nothing = []
+    for e in ds.episodes:
+        rows = ds.episode_index == e["index"]
+        nothing = ds.state[rows, 2] < -0.5  # the gripper closed on nothing
+        # only an early grasp closes the hand on nothing, for one frame, where the expert opens it
+        assert nothing.sum() <= (e["slip"] == "early_grasp")
+        assert (ds.actions_absolute[rows][nothing, 2] < 0).all()
+        if e["slip"] == "late_grasp":  # held open at the object: frames where the expert closes and stays
+            grip, aperture = ds.actions_absolute[rows][:, 2], ds.state[rows, 2]
+            assert ((grip > 0) & (aperture > 0.5)).sum() >= 2
+        if e["slip"] == "early_grasp":
+            on_nothing.append(bool(nothing.any()))
+    # the rest closed on a neighbouring object (let go of at once by the expert)
+    assert np.mean(on_nothing) >= 0.8
+    # benchmark demos (post-training data) never slip
+    a = generate_demos("T4", 12, seed=0, config=SuiteConfig(pretrain_recovery=1.0))
+    b = generate_demos("T4", 12, seed=0)
+    assert all(e["slip"] is None for e in a.episodes)
+    np.testing.assert_array_equal(a.actions_delta, b.actions_delta)
+    with pytest.raises(ValueError, match="pretrain_recovery"):
+        SuiteConfig(pretrain_recovery=1.5)
+
+
+def _scripted(env_of, grip=None, still=False, target="prompt", let_go=False):
+    """A chunk policy from the expert (10 copies of its next action) on the env `env_of()` returns:
+    optionally never closing, never moving, acting for the trained prompt, or opening the hand
+    once it has held something and never closing it again."""
+    rng = np.random.default_rng(0)
+    has_held = None
+
+    def act(obs, prompts, step):
+        nonlocal has_held
+        env = env_of()
+        a = expert_actions(env, rng, target)
+        if grip is not None:
+            a[:, 2] = grip
+        if still:
+            a[:, :2] = env.ee
+        if let_go:
+            has_held = (env.held_obj >= 0) | (False if has_held is None else has_held)
+            a[:, 2] = np.where(has_held, -1.0, a[:, 2])
+        return np.repeat(a[:, None], 10, axis=1)
+    return act
+
+
+def test_failure_modes_name_what_the_gripper_did():
+    from delock.evaluate import EvalConfig, run_condition
+    from delock.suites.tabletop.failures import GraspWatch
+
+    def modes(task, condition=0, trials=12, **kw):
+        watch = GraspWatch(trace=True)
+        cond = TASKS[task].conditions()[condition]
+        result = run_condition(_scripted(lambda: watch.env, **kw), task, cond, SuiteConfig(action_repr="absolute"),
+                               EvalConfig(trials=trials, split="validation", execute_steps=1), observer=watch)
+        assert len(watch.trace) == max(t["steps"] for t in result.per_trial)  # one entry per executed step
+        return watch.modes([t["success"] for t in result.per_trial])
+
+    assert modes("T4") == [None] * 12                                 # the expert succeeds
+    assert set(modes("T4", grip=-1.0)) == {"passed over"}             # reaches every object, never closes
+    assert set(modes("T4", grip=-1.0, still=True)) == {"never reached"}
+    assert set(modes("T4", condition=1, target="trained")) == {"wrong object"}  # carrot asked, bread moved
+    assert set(modes("T4", let_go=True)) == {"dropped"}               # grasps it once, lets go at once
+    assert set(modes("T8", trials=4, grip=-1.0)) == {"door"}
+    with pytest.raises(RuntimeError, match="not observed"):
+        GraspWatch().modes([False])

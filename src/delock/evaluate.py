@@ -28,6 +28,9 @@ DEFAULT_SCALES = (1.0, 1.25, 1.5, 2.0, 3.0)
 
 # (observation dict, prompts, step) -> (N, horizon, action_dim) numpy chunk
 ChunkPolicy = Callable[[dict, Sequence[str], int], np.ndarray]
+# (env, live rows) -> None: called once after reset and after every env step, to read the
+# simulator's true state during a rollout (e.g. delock.suites.tabletop.failures.GraspWatch)
+RolloutObserver = Callable[[Any, np.ndarray], None]
 
 
 @dataclass(frozen=True)
@@ -109,8 +112,10 @@ def model_policy(model: FlowVLA, guidance: GuidanceConfig, flow_steps: int = 10,
 
 
 def run_condition(policy: ChunkPolicy, task: str, condition, suite_config, cfg: EvalConfig,
-                  guidance_scale: float = 1.0, keep_trajectories: bool = False) -> ConditionResult:
-    """Roll out `cfg.trials` episodes of one (task, condition) in one vectorized env."""
+                  guidance_scale: float = 1.0, keep_trajectories: bool = False,
+                  observer: RolloutObserver | None = None) -> ConditionResult:
+    """Roll out `cfg.trials` episodes of one (task, condition) in one vectorized env; `observer`
+    sees the env after reset and after every step (rows still running marked live)."""
     from delock.suites.registry import make_env
 
     seeds = cfg.seeds()
@@ -119,6 +124,8 @@ def run_condition(policy: ChunkPolicy, task: str, condition, suite_config, cfg: 
     prompts = list(env.prompts)
     n = len(seeds)
     done = np.zeros(n, dtype=bool)
+    if observer is not None:
+        observer(env, ~done)
     success = np.zeros(n, dtype=bool)
     locked = np.zeros(n, dtype=bool)
     acted_on: list[str | None] = [None] * n
@@ -130,6 +137,8 @@ def run_condition(policy: ChunkPolicy, task: str, condition, suite_config, cfg: 
         for k in range(min(cfg.execute_steps, chunk.shape[1])):
             obs, _, terminated, truncated, info = env.step(chunk[:, k])
             live = ~done
+            if observer is not None:
+                observer(env, live)
             if keep_trajectories:
                 for i in np.flatnonzero(live):
                     trajectories[i].append([float(v) for v in chunk[i, k]])

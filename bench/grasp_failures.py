@@ -1,0 +1,68 @@
+"""Why does a policy fail a pick-and-place condition? Counts every failed trial by what its gripper did.
+
+Rolls a checkpoint out on the evaluator's test seeds (the same episodes, flow noise and chunking
+as `delock quality` / `delock eval`, plain sampling, so the successes equal theirs) and classifies
+each failure from the environment's true state (`delock.suites.tabletop.failures`): wrong object,
+passed over (within the grasp radius with the hand open, never grasped), closed short (closed on
+nothing within twice the radius), never reached, dropped (grasped; the goal never held).
+
+    python bench/grasp_failures.py                                    # the shipped generalist, T2-T4, T6, T7
+    python bench/grasp_failures.py --checkpoint runs/generalist/model --tasks T4 --trials 50
+    python bench/grasp_failures.py --tasks T4 --trace 5   # also each step of the first 5 failed trials
+
+A trace line reads `step:distance` to the goal's object, then `o` hand open, `C` closed, `H` holding it.
+"""
+
+from __future__ import annotations
+
+import argparse
+from collections import Counter
+
+import numpy as np
+import torch
+
+from delock.backends.tiny import TinyVLA
+from delock.evaluate import EvalConfig, model_policy, run_condition
+from delock.guidance import GuidanceConfig
+from delock.posttrain import GENERALIST, base_metadata
+from delock.suites.registry import suite_config
+from delock.suites.spec import TASKS
+from delock.suites.tabletop.failures import FAILURE_MODES, GraspWatch
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--checkpoint", default=str(GENERALIST))
+    ap.add_argument("--tasks", nargs="+", default=["T2", "T3", "T4", "T6", "T7"])
+    ap.add_argument("--trials", type=int, default=50)
+    ap.add_argument("--split", default="test")
+    ap.add_argument("--trace", type=int, default=0, help="print each step of this many failed trials per condition")
+    args = ap.parse_args()
+    torch.set_num_threads(1)
+    model = TinyVLA.from_pretrained(args.checkpoint)
+    action_repr = base_metadata(args.checkpoint).get("action_repr", "absolute")
+    cfg = EvalConfig(trials=args.trials, split=args.split)
+    suite = suite_config("tabletop", image_size=model.cfg.image_size, action_repr=action_repr)
+    modes = [m for m in FAILURE_MODES if m != "door"]
+    print(f"checkpoint {args.checkpoint}, {args.trials} {args.split} trials per condition\n")
+    print("| task | condition | success | " + " | ".join(modes) + " |")
+    print("|---|---|---|" + "---|" * len(modes))
+    for task in args.tasks:
+        guidance = GuidanceConfig(scale=1.0, negative_prompts=(TASKS[task].train_prompt,))
+        for condition in TASKS[task].conditions():
+            policy = model_policy(model, guidance, cfg.flow_steps, cfg.noise_seed)
+            watch = GraspWatch(trace=args.trace > 0)
+            result = run_condition(policy, task, condition, suite, cfg, observer=watch)
+            per_trial = watch.modes([t["success"] for t in result.per_trial])
+            c = Counter(per_trial)
+            print(f"| {task} | {condition.name} | {c[None]}/{args.trials} | " + " | ".join(str(c[m]) for m in modes)
+                  + " |", flush=True)
+            failed = [i for i, m in enumerate(per_trial) if m is not None][: args.trace]
+            for i in failed:
+                steps = [f"{t}:{d[i]:.2f}{'C' if closed[i] else 'o'}{'H' if held[i] else ''}"
+                         for t, (d, closed, held) in enumerate(watch.trace) if not np.isnan(d[i])]
+                print(f"    trial {i} ({per_trial[i]}): " + " ".join(steps))
+
+
+if __name__ == "__main__":
+    main()
