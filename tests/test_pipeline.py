@@ -120,6 +120,8 @@ def test_pretrain_on_tabletop_trains_the_grounding_head(tmp_path):
         PretrainConfig(recovery_share=-0.1)
     with pytest.raises(ValueError, match="tabletop suite only"):
         PretrainConfig(suite="libero", recovery_share=0.5)
+    with pytest.raises(ValueError, match="stem_channels must be positive"):
+        PretrainConfig(stem_channels=(16, 0))
 
 
 def test_pretrain_continues_from_a_checkpoint_and_refuses_another_config(tmp_path):
@@ -141,3 +143,7 @@ def test_pretrain_continues_from_a_checkpoint_and_refuses_another_config(tmp_pat
     assert meta["recovery_share"] == 1.0 and meta["init"].endswith("model")
     with pytest.raises(ValueError, match="model config differs"):
         main([*args, "--init", str(tmp_path / "a" / "model"), "--out", str(tmp_path / "c")])  # base size
+    # the stem is an option: one stride-2 conv more than debug's one halves the token grid's side
+    main([*args, "--size", "debug", "--stem-channels", "8", "8", "--out", str(tmp_path / "d")])
+    coarse = TinyVLA.from_pretrained(tmp_path / "d" / "model")
+    assert coarse.cfg.stem_channels == (8, 8) and coarse.cfg.grid == start.cfg.grid // 2 == coarse.cfg.image_size // 8

@@ -56,6 +56,9 @@ class PretrainConfig:
     instructions_per_scene: int | None = None  # tabletop: each scene under this many instructions (None: 2; LIBERO 1)
     recovery_share: float = 0.0    # tabletop: share of episodes with one executed gripper slip and its recovery
     init: Path | None = None       # start from this checkpoint (same model config) instead of from scratch
+    # the visual encoder's stride-2 conv channels (None: the size's own); each conv fewer doubles the
+    # token grid's side: at 64 px, (16, 48) gives 8 × 8 image tokens per camera instead of 4 × 4
+    stem_channels: tuple[int, ...] | None = None
 
     def __post_init__(self) -> None:
         if self.grounding_weight < 0:
@@ -72,6 +75,8 @@ class PretrainConfig:
             raise ValueError(f"recovery_share must be in [0, 1], got {self.recovery_share}")
         if self.suite != "tabletop" and self.recovery_share > 0:
             raise ValueError("recovery_share applies to the tabletop suite only")
+        if self.stem_channels is not None and any(c < 1 for c in self.stem_channels):
+            raise ValueError(f"stem_channels must be positive, got {self.stem_channels}")
 
 
 def vocabulary(prompts) -> tuple[str, ...]:
@@ -133,7 +138,8 @@ def run(cfg: PretrainConfig) -> Path:
     grounded = cfg.grounding_weight > 0 and data.grounding is not None
     if cfg.grounding_weight > 0 and not grounded:
         print(f"  the {cfg.suite} demos carry no grounding labels: training on the flow loss alone")
-    model_cfg = TinyVLAConfig.preset(cfg.size, words=words, **data_shapes(data),
+    stem = {} if cfg.stem_channels is None else {"stem_channels": tuple(cfg.stem_channels)}
+    model_cfg = TinyVLAConfig.preset(cfg.size, words=words, **data_shapes(data), **stem,
                                      grounding_dim=data.grounding.shape[1] if grounded else 0)
     model = TinyVLA(model_cfg)
     if cfg.init is not None:
