@@ -1,6 +1,8 @@
 """The report's multi-seed views, on hand-built job records."""
 
-from delock.report import collect, markdown_table, per_seed_table
+import pytest
+
+from delock.report import NothingToPlot, collect, markdown_table, per_seed_table, plot_success_bars
 
 
 def _job(recipe, seed, task, novel, trained, trials=20):
@@ -27,3 +29,13 @@ def test_cells_of_several_seeds_are_mean_and_range():
     jobs = [_job("sft", 0, "T6", 1, 19), _job("sft", 1, "T6", 4, 18), _job("sft", 2, "T6", 4, 20)]
     table = markdown_table(collect(jobs), "table2")
     assert "| sft | 3.0/20 (1–4) |" in table
+
+
+def test_success_bars_plot_seeds_with_equal_rates_and_refuse_an_empty_run(tmp_path):
+    """Three seeds at 19/20 have a mean that differs from 0.95 in the last bit: the error bar must
+    not come out negative (matplotlib refuses it, and the figure would silently go stale)."""
+    jobs = [_job("frozen_vis", s, "T2", 19, 19) for s in range(3)] + [_job("sft", s, "T2", 3, 18) for s in range(3)]
+    plot_success_bars(collect(jobs), tmp_path / "bars.png")
+    assert (tmp_path / "bars.png").stat().st_size > 0
+    with pytest.raises(NothingToPlot):
+        plot_success_bars({}, tmp_path / "empty.png")

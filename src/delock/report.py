@@ -20,6 +20,10 @@ RECIPE_ORDER = ("pretrained", "sft", "retain", "spatial_forcing", "generalist_re
                 "frozen_vis", "delock_no_cpg", "delock")
 
 
+class NothingToPlot(ValueError):
+    """A figure has no data in this run (no CPG recipe, no λ sweep): it is skipped, not an error."""
+
+
 def load_jobs(out: Path) -> list[dict]:
     return [json.loads(p.read_text()) for p in sorted((Path(out) / "jobs").glob("*.json"))]
 
@@ -132,8 +136,8 @@ def write_report(out: Path, cfg, wall_seconds: float | None = None) -> str:
                        (lambda p: plot_lambda_sweep(out, p), "lambda_sweep.png")):
         try:
             plot(out / name)
-        except ValueError:
-            pass  # nothing to plot in this run (e.g. no CPG recipe, no λ sweep)
+        except NothingToPlot:
+            pass  # e.g. no CPG recipe, no λ sweep in this run; any other error is a bug and surfaces
     return text
 
 
@@ -141,7 +145,7 @@ def plot_lambda_sweep(out: Path, path: Path) -> None:
     """Validation success (all conditions of the sweep tasks) against the anchor λ."""
     sweep = Path(out) / "lam_sweep.json"
     if not sweep.exists():
-        raise ValueError("no λ sweep")
+        raise NothingToPlot("no λ sweep")
     data = json.loads(sweep.read_text())
     lams = sorted(float(k) for k in data["scores"])
     plt = pyplot()
@@ -190,7 +194,7 @@ def plot_success_bars(cells: dict, path: Path) -> None:
     cols = _columns(cells, "table2") + _columns(cells, "table3")
     recipes = [r for r in RECIPE_ORDER if any(k[0] == r for k in cells)]
     if not cols or not recipes:
-        raise ValueError("no cells to plot")
+        raise NothingToPlot("no cells to plot")
     plt = pyplot()
     import numpy as np
 
@@ -203,8 +207,10 @@ def plot_success_bars(cells: dict, path: Path) -> None:
             rates = [res["successes"] / res["trials"] for res in cells.get((r, t, c), [])] or [float("nan")]
             m = float(np.mean(rates))
             means.append(m)
-            lo.append(m - min(rates))
-            hi.append(max(rates) - m)
+            # clamped: the mean of equal rates can differ from them in the last bit, and matplotlib
+            # refuses a negative error bar
+            lo.append(max(0.0, m - min(rates)))
+            hi.append(max(0.0, max(rates) - m))
         ax.bar(x + i * width - 0.4 + width / 2, means, width, yerr=[lo, hi], label=r, capsize=2)
     ax.set_xticks(x)
     ax.set_xticklabels([f"{t}\n{c.removeprefix('novel_').replace('_', ' ')}" for t, c in cols], fontsize=7)
@@ -225,7 +231,7 @@ def plot_guidance_sweep(jobs: list[dict], path: Path) -> None:
         if sweep:
             series[(job["job"]["task"], job["job"]["recipe"])].append(sweep)
     if not series:
-        raise ValueError("no guidance sweeps")
+        raise NothingToPlot("no guidance sweeps")
     plt = pyplot()
     fig, ax = plt.subplots(figsize=(6, 4))
     for (task, recipe), sweeps in sorted(series.items()):
