@@ -49,8 +49,8 @@ def main() -> None:
     print("|---|---|---|" + "---|" * len(modes))
     for task in args.tasks:
         guidance = GuidanceConfig(scale=1.0, negative_prompts=(TASKS[task].train_prompt,))
+        policy = model_policy(model, guidance, cfg.flow_steps, cfg.noise_seed)
         for condition in TASKS[task].conditions():
-            policy = model_policy(model, guidance, cfg.flow_steps, cfg.noise_seed)
             watch = GraspWatch(trace=args.trace > 0)
             result = run_condition(policy, task, condition, suite, cfg, observer=watch)
             per_trial = watch.modes([t["success"] for t in result.per_trial])

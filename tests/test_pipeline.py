@@ -125,8 +125,8 @@ def test_pretrain_on_tabletop_trains_the_grounding_head(tmp_path):
 
 
 def test_pretrain_continues_from_a_checkpoint_and_refuses_another_config(tmp_path):
-    """`--init` starts from the given weights (the first logged loss is the checkpoint's, not a
-    scratch model's); a checkpoint of another size cannot be continued."""
+    """`--init` starts from the given weights (at lr 1e-9 they come out as they went in, unlike a
+    scratch model's); a checkpoint of another size cannot be continued; `--stem-channels` sets the stem."""
     from delock.cli import main
 
     args = ["pretrain", "--episodes", "4", "--steps", "3", "--batch-size", "4", "--warmup-steps", "1"]

@@ -114,7 +114,7 @@ def _scripted(env_of, grip=None, still=False, target="prompt", let_go=False):
     optionally never closing, never moving, acting for the trained prompt, or opening the hand
     once it has held something and never closing it again."""
     rng = np.random.default_rng(0)
-    has_held = None
+    has_held = False
 
     def act(obs, prompts, step):
         nonlocal has_held
@@ -125,7 +125,7 @@ def _scripted(env_of, grip=None, still=False, target="prompt", let_go=False):
         if still:
             a[:, :2] = env.ee
         if let_go:
-            has_held = (env.held_obj >= 0) | (False if has_held is None else has_held)
+            has_held = has_held | (env.held_obj >= 0)
             a[:, 2] = np.where(has_held, -1.0, a[:, 2])
         return np.repeat(a[:, None], 10, axis=1)
     return act

@@ -301,9 +301,6 @@ def _rollout_batch(env: TabletopEnv, seeds: np.ndarray, condition, rng: np.rando
         disp, grip = expert_commands(env, rng)
         delta = commands_to_actions(env, disp, grip, "delta")
         absolute = commands_to_actions(env, disp, grip, "absolute")
-        executed, slips = slip_grip(env, disp, grip, phase, reach, (budget > 0) & ~env.done)
-        budget -= slips
-        slipped |= slips
         for c in obs["images"]:
             scratch[f"images_{c}"][t, live] = obs["images"][c][live]
             scratch[f"image_masks_{c}"][t, live] = obs["image_masks"][c][live]
@@ -311,7 +308,14 @@ def _rollout_batch(env: TabletopEnv, seeds: np.ndarray, condition, rng: np.rando
             scratch[k][t, live] = v[live]
         scratch["grounding"][t, live] = env.goal_points()[live]
         # The recorded actions are the expert's; a slip changes only the executed gripper.
-        obs, _, _, _, info = env.step(commands_to_actions(env, disp, executed))
+        action = delta if env.config.action_repr == "delta" else absolute
+        if budget.any():  # episodes armed with a slip not yet spent (none without recovery demos)
+            executed, slips = slip_grip(env, disp, grip, phase, reach, (budget > 0) & ~env.done)
+            budget -= slips
+            slipped |= slips
+            if slips.any():
+                action = commands_to_actions(env, disp, executed)
+        obs, _, _, _, info = env.step(action)
         t += 1
     out = []
     for i, sc in enumerate(env.scenes):

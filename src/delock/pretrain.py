@@ -138,16 +138,16 @@ def run(cfg: PretrainConfig) -> Path:
     grounded = cfg.grounding_weight > 0 and data.grounding is not None
     if cfg.grounding_weight > 0 and not grounded:
         print(f"  the {cfg.suite} demos carry no grounding labels: training on the flow loss alone")
-    stem = {} if cfg.stem_channels is None else {"stem_channels": tuple(cfg.stem_channels)}
+    stem = {} if cfg.stem_channels is None else {"stem_channels": cfg.stem_channels}
     model_cfg = TinyVLAConfig.preset(cfg.size, words=words, **data_shapes(data), **stem,
                                      grounding_dim=data.grounding.shape[1] if grounded else 0)
-    model = TinyVLA(model_cfg)
-    if cfg.init is not None:
-        start = TinyVLA.from_pretrained(cfg.init)
-        if start.cfg != model_cfg:
+    if cfg.init is None:
+        model = TinyVLA(model_cfg)
+    else:
+        model = TinyVLA.from_pretrained(cfg.init)
+        if model.cfg != model_cfg:
             raise ValueError(f"--init {cfg.init}: its model config differs from the one these data and --size give "
                              "(another vocabulary, size or camera set); it cannot be continued on them")
-        model = start
     train_cfg = TrainConfig(steps=cfg.steps, batch_size=cfg.batch_size, lr=cfg.lr, warmup_steps=cfg.warmup_steps,
                             seed=cfg.seed, log_every=50, checkpoint_every=1000, schedule="cosine")
     out = Path(cfg.out)
