@@ -42,11 +42,11 @@ def test_recomputed_probabilities_are_the_ones_sdpa_applies():
     for h in hooks:
         h.remove()
     per_layer = []
-    for block, (x, mask) in zip(m.prefix.blocks, inputs):
+    for block, (x, bias) in zip(m.prefix.blocks, inputs):  # the key mask as the additive bias SDPA gets
         h = block.norm1(x)
         q, k = block.attn._split(block.attn.q_proj(h)), block.attn._split(block.attn.k_proj(h))
         eye = torch.eye(x.shape[1]).expand(x.shape[0], m.cfg.heads, -1, -1)  # values = one-hot: output = weights
-        per_layer.append(F.scaled_dot_product_attention(q, k, eye, attn_mask=mask[:, None, None, :]))
+        per_layer.append(F.scaled_dot_product_attention(q, k, eye, attn_mask=bias))
     for i in range(2):
         att = m.prefix_attention(feats, prompts, state, layers=[i])
         assert torch.allclose(att.probs, per_layer[i], atol=1e-6)

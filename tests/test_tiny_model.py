@@ -4,8 +4,10 @@ import time
 
 import pytest
 import torch
+import torch.nn.functional as F
 
 from delock.backends.tiny import TinyVLA, TinyVLAConfig
+from delock.backends.tiny.model import key_bias
 from delock.checkpoint import CheckpointError
 from delock.flow import euler_sample
 from delock.guidance import GuidanceConfig
@@ -137,6 +139,25 @@ def test_parameter_groups(model):
         assert all(not n.startswith("vision.") for n in hit)
     vlm = [n for n in modules if re.fullmatch(model.lora_groups()["vlm"], n)]
     assert all(n.startswith("prefix.") for n in vlm)
+
+
+def test_key_bias_is_the_bool_mask_as_an_additive_bias():
+    mask = torch.tensor([[True, False, True], [False, True, True]])
+    bias = key_bias(mask)
+    assert bias.shape == (2, 1, 1, 3)
+    assert bias[0, 0, 0].tolist() == [0.0, float("-inf"), 0.0]
+    g = torch.Generator().manual_seed(0)
+    q, k, v = (torch.randn(2, 2, 4, 8, generator=g) for _ in range(3))
+    k, v = torch.cat([k, k[:, :, :1]], 2)[:, :, :3], torch.cat([v, v[:, :, :1]], 2)[:, :, :3]
+    assert torch.equal(F.scaled_dot_product_attention(q, k, v, attn_mask=bias),
+                       F.scaled_dot_product_attention(q, k, v, attn_mask=mask[:, None, None, :]))
+
+
+def test_saved_weights_are_the_parameters_only(model):
+    # The cached time periods and modulation offsets are functions of the config, not weights:
+    # checkpoints (the shipped generalist's too) hold exactly the parameters.
+    assert set(model.state_dict()) == {name for name, _ in model.named_parameters()}
+    assert {name for name, _ in model.named_buffers()} >= {"expert.time_periods", "expert.blocks.0.modulation_offset"}
 
 
 def test_checkpoint_round_trip_and_corruption(model, tmp_path):

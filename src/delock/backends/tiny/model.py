@@ -58,12 +58,19 @@ class Attention(nn.Module):
     def kv(self, source: Tensor) -> tuple[Tensor, Tensor]:
         return self._split(self.k_proj(source)), self._split(self.v_proj(source))
 
-    def forward(self, x: Tensor, kv: tuple[Tensor, Tensor], key_mask: Tensor | None = None) -> Tensor:
+    def forward(self, x: Tensor, kv: tuple[Tensor, Tensor], key_bias: Tensor | None = None) -> Tensor:
+        """key_bias: (B, 1, 1, L) additive, 0 for real keys and -inf for masked ones (`key_bias()`)."""
         q = self._split(self.q_proj(x))
-        mask = None if key_mask is None else key_mask[:, None, None, :]
-        out = F.scaled_dot_product_attention(q, kv[0], kv[1], attn_mask=mask)
+        out = F.scaled_dot_product_attention(q, kv[0], kv[1], attn_mask=key_bias)
         b, h, n, dh = out.shape
         return self.o_proj(out.transpose(1, 2).reshape(b, n, h * dh))
+
+
+def key_bias(mask: Tensor) -> Tensor:
+    """(B, L) bool key mask -> (B, 1, 1, L) additive attention bias. Built once per prefix and reused
+    by every block and Euler step: scaled_dot_product_attention would convert a bool mask on every call."""
+    zero = torch.zeros((), dtype=torch.float32, device=mask.device)
+    return torch.where(mask, zero, float("-inf"))[:, None, None, :]
 
 
 class MLP(nn.Module):
@@ -86,9 +93,9 @@ class Block(nn.Module):
         self.norm2 = nn.LayerNorm(dim)
         self.mlp = MLP(dim, mlp_ratio)
 
-    def forward(self, x: Tensor, key_mask: Tensor | None = None) -> Tensor:
+    def forward(self, x: Tensor, key_bias: Tensor | None = None) -> Tensor:
         h = self.norm1(x)
-        x = x + self.attn(h, self.attn.kv(h), key_mask)
+        x = x + self.attn(h, self.attn.kv(h), key_bias)
         return x + self.mlp(self.norm2(x))
 
 
@@ -107,14 +114,18 @@ class ExpertBlock(nn.Module):
         self.modulation = nn.Linear(dim, 6 * dim)
         nn.init.zeros_(self.modulation.weight)
         nn.init.zeros_(self.modulation.bias)
+        # The 1 of (1 + scale) and (1 + gate), added to the whole modulation in one op (not saved).
+        offset = torch.tensor([0.0, 1.0, 1.0, 0.0, 1.0, 1.0]).repeat_interleave(dim)
+        self.register_buffer("modulation_offset", offset, persistent=False)
 
-    def forward(self, x: Tensor, time_emb: Tensor, prefix_kv: tuple[Tensor, Tensor], prefix_mask: Tensor) -> Tensor:
-        s1, c1, g1, s2, c2, g2 = self.modulation(time_emb)[:, None, :].chunk(6, dim=-1)
-        h = self.norm1(x) * (1 + c1) + s1
-        x = x + (1 + g1) * self.self_attn(h, self.self_attn.kv(h))
-        x = x + self.cross_attn(self.norm_cross(x), prefix_kv, prefix_mask)
-        h = self.norm2(x) * (1 + c2) + s2
-        return x + (1 + g2) * self.mlp(h)
+    def forward(self, x: Tensor, time_emb: Tensor, prefix_kv: tuple[Tensor, Tensor], prefix_bias: Tensor) -> Tensor:
+        modulation = self.modulation(time_emb) + self.modulation_offset
+        s1, c1, g1, s2, c2, g2 = modulation[:, None, :].chunk(6, dim=-1)  # c, g: 1 + scale, 1 + gate
+        h = self.norm1(x) * c1 + s1
+        x = x + g1 * self.self_attn(h, self.self_attn.kv(h))
+        x = x + self.cross_attn(self.norm_cross(x), prefix_kv, prefix_bias)
+        h = self.norm2(x) * c2 + s2
+        return x + g2 * self.mlp(h)
 
 
 class VisionEncoder(nn.Module):
@@ -150,12 +161,16 @@ class Prefix:
     tokens: Tensor                       # (B, L, width)
     mask: Tensor                         # (B, L) bool
     kv: tuple[tuple[Tensor, Tensor], ...]  # per expert block: cached cross-attention keys/values
+    bias: Tensor                         # (B, 1, 1, L) the mask as an additive attention bias
 
 
-def time_embedding(t: Tensor, dim: int) -> Tensor:
-    """Sinusoidal embedding of flow time t ∈ [0, 1] with periods from 4e-3 to 4 (as pi0)."""
-    half = dim // 2
-    periods = 4e-3 * (4.0 / 4e-3) ** torch.linspace(0, 1, half, device=t.device)
+def time_periods(dim: int) -> Tensor:
+    """Periods of the flow-time embedding's sinusoids, 4e-3 to 4 (as pi0): dim // 2 of them."""
+    return 4e-3 * (4.0 / 4e-3) ** torch.linspace(0, 1, dim // 2)
+
+
+def time_embedding(t: Tensor, periods: Tensor) -> Tensor:
+    """Sinusoidal embedding of flow time t ∈ [0, 1]: (B,) -> (B, 2·len(periods))."""
     angles = 2 * math.pi * t[:, None] / periods[None, :]
     return torch.cat([angles.sin(), angles.cos()], dim=-1)
 
@@ -183,6 +198,8 @@ class TinyVLA(nn.Module):
         self.expert = nn.Module()
         self.expert.action_in = nn.Linear(cfg.action_dim, ew)
         self.expert.pos = nn.Parameter(torch.randn(cfg.horizon, ew) * 0.02)
+        # Not a parameter and not saved: a function of the width, kept so no Euler step rebuilds it.
+        self.expert.register_buffer("time_periods", time_periods(ew), persistent=False)
         self.expert.time_mlp_in = nn.Linear(ew, ew)
         self.expert.time_mlp_out = nn.Linear(ew, ew)
         self.expert.blocks = nn.ModuleList(
@@ -244,9 +261,10 @@ class TinyVLA(nn.Module):
         state_tok = self.prefix.state_proj(state.to(device, torch.float32))[:, None, :]
         x = torch.cat([img.reshape(batch, -1, self.cfg.width), state_tok, text], dim=1)
         mask = torch.cat([features.mask, torch.ones(batch, 1, dtype=torch.bool, device=device), text_mask], dim=1)
+        bias = key_bias(mask)
         hidden = None
         for i, block in enumerate(self.prefix.blocks):
-            x = block(x, mask)
+            x = block(x, bias)
             if return_layer is not None and i == return_layer:
                 hidden = x[:, : features.tokens.shape[1]]
         return self.prefix.norm(x), mask, hidden
@@ -258,7 +276,7 @@ class TinyVLA(nn.Module):
 
         scaled_dot_product_attention does not return its weights, so each chosen block's input is
         captured with a forward pre-hook while the ordinary `prefix_tokens` runs, and
-        softmax(q·kᵀ/√d) with the key mask is recomputed from that block's own q/k projections.
+        softmax(q·kᵀ/√d + key bias) is recomputed from that block's own q/k projections.
         """
         depth = len(self.prefix.blocks)
         chosen = tuple(range(depth)) if layers is None else tuple(int(i) for i in layers)
@@ -267,12 +285,12 @@ class TinyVLA(nn.Module):
         probs: list[Tensor] = []
 
         def capture(block: Block, args: tuple) -> None:
-            x, key_mask = args
+            x, bias = args
             attn = block.attn
             h = block.norm1(x)
             q, k = attn._split(attn.q_proj(h)), attn._split(attn.k_proj(h))
             scores = q @ k.transpose(-1, -2) / math.sqrt(q.shape[-1])
-            probs.append(scores.masked_fill(~key_mask[:, None, None, :], float("-inf")).softmax(-1))
+            probs.append((scores + bias).softmax(-1))
 
         hooks = [self.prefix.blocks[i].register_forward_pre_hook(capture) for i in sorted(set(chosen))]
         try:
@@ -292,10 +310,11 @@ class TinyVLA(nn.Module):
 
     def _make_prefix(self, tokens: Tensor, mask: Tensor) -> Prefix:
         kv = tuple(block.cross_attn.kv(tokens) for block in self.expert.blocks)
-        return Prefix(tokens, mask, kv)
+        return Prefix(tokens, mask, kv, key_bias(mask))
 
     def slice_prefix(self, prefix: Prefix, rows: int) -> Prefix:
-        return Prefix(prefix.tokens[:rows], prefix.mask[:rows], tuple((k[:rows], v[:rows]) for k, v in prefix.kv))
+        return Prefix(prefix.tokens[:rows], prefix.mask[:rows], tuple((k[:rows], v[:rows]) for k, v in prefix.kv),
+                      prefix.bias[:rows])
 
     def velocity(self, prefix: Prefix, x_t: Tensor, t: float | Tensor) -> Tensor:
         batch = x_t.shape[0]
@@ -304,11 +323,10 @@ class TinyVLA(nn.Module):
         t = torch.as_tensor(t, dtype=torch.float32, device=x_t.device)
         if t.dim() == 0:
             t = t.expand(batch)
-        ew = self.cfg.expert_width
-        time_emb = self.expert.time_mlp_out(F.silu(self.expert.time_mlp_in(time_embedding(t, ew))))
+        time_emb = self.expert.time_mlp_out(F.silu(self.expert.time_mlp_in(time_embedding(t, self.expert.time_periods))))
         x = self.expert.action_in(x_t) + self.expert.pos
         for block, kv in zip(self.expert.blocks, prefix.kv):
-            x = block(x, time_emb, kv, prefix.mask)
+            x = block(x, time_emb, kv, prefix.bias)
         return self.expert.action_out(self.expert.norm_out(x))
 
     def flow_loss(self, batch: TrainBatch, generator: torch.Generator | None = None) -> Tensor:
