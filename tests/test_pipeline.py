@@ -141,7 +141,7 @@ def test_pretrain_continues_from_a_checkpoint_and_refuses_another_config(tmp_pat
     assert any(not torch.allclose(scratch[k], v) for k, v in cont.state_dict().items())
     meta = json.loads((tmp_path / "b" / "model" / "metadata.json").read_text())["pretrain"]
     assert meta["recovery_share"] == 1.0 and meta["init"].endswith("model")
-    with pytest.raises(ValueError, match="model config differs"):
+    with pytest.raises(ValueError, match=r"model config differs.*width: 16 there, 64 here"):  # named fields
         main([*args, "--init", str(tmp_path / "a" / "model"), "--out", str(tmp_path / "c")])  # base size
     # the stem is an option: one stride-2 conv more than debug's one halves the token grid's side
     main([*args, "--size", "debug", "--stem-channels", "8", "8", "--out", str(tmp_path / "d")])

@@ -19,6 +19,7 @@ delock/assets/generalist was produced by this command (see docs/model_card.md).
 
 from __future__ import annotations
 
+import dataclasses
 import platform
 import re
 import time
@@ -146,8 +147,10 @@ def run(cfg: PretrainConfig) -> Path:
     else:
         model = TinyVLA.from_pretrained(cfg.init)
         if model.cfg != model_cfg:
-            raise ValueError(f"--init {cfg.init}: its model config differs from the one these data and --size give "
-                             "(another vocabulary, size or camera set); it cannot be continued on them")
+            differ = [f"{f.name}: {getattr(model.cfg, f.name)!r} there, {getattr(model_cfg, f.name)!r} here"
+                      for f in dataclasses.fields(model_cfg) if getattr(model.cfg, f.name) != getattr(model_cfg, f.name)]
+            raise ValueError(f"--init {cfg.init}: its model config differs from the one these data, --size and "
+                             f"--stem-channels give, so it cannot be continued on them ({'; '.join(differ)})")
     train_cfg = TrainConfig(steps=cfg.steps, batch_size=cfg.batch_size, lr=cfg.lr, warmup_steps=cfg.warmup_steps,
                             seed=cfg.seed, log_every=50, checkpoint_every=1000, schedule="cosine")
     out = Path(cfg.out)
