@@ -40,6 +40,8 @@ def main() -> None:
         print(f"| {k[0]} | {k[1]} | {k[2]} | " + " | ".join(cells) + " |")
     at_bar = [sum(r[k]["rate"] >= args.bar for k in keys) for r in reports]
     print(f"| conditions ≥ {args.bar:.0%} | | | " + " | ".join(f"{n} / {len(keys)}" for n in at_bar) + " |")
+    print(f"| all successes (of {sum(trials.values())}) | | | "
+          + " | ".join(str(sum(r[k]["successes"] for k in keys)) for r in reports) + " |")
     total = sum(trials[k] for k in short)
     sums = [sum(r[k]["successes"] for k in short) for r in reports]
     print(f"| sum over {names[0]}'s {len(short)} misses (of {total}) | | | " + " | ".join(map(str, sums)) + " |")
