@@ -66,10 +66,11 @@ class Attention(nn.Module):
         return self.o_proj(out.transpose(1, 2).reshape(b, n, h * dh))
 
 
-def key_bias(mask: Tensor) -> Tensor:
-    """(B, L) bool key mask -> (B, 1, 1, L) additive attention bias. Built once per prefix and reused
-    by every block and Euler step: scaled_dot_product_attention would convert a bool mask on every call."""
-    zero = torch.zeros((), dtype=torch.float32, device=mask.device)
+def key_bias(mask: Tensor, dtype: torch.dtype = torch.float32) -> Tensor:
+    """(B, L) bool key mask -> (B, 1, 1, L) additive attention bias in the queries' dtype. Built once
+    per prefix and reused by every block and Euler step: scaled_dot_product_attention would convert
+    a bool mask on every call."""
+    zero = torch.zeros((), dtype=dtype, device=mask.device)
     return torch.where(mask, zero, float("-inf"))[:, None, None, :]
 
 
@@ -261,7 +262,7 @@ class TinyVLA(nn.Module):
         state_tok = self.prefix.state_proj(state.to(device, torch.float32))[:, None, :]
         x = torch.cat([img.reshape(batch, -1, self.cfg.width), state_tok, text], dim=1)
         mask = torch.cat([features.mask, torch.ones(batch, 1, dtype=torch.bool, device=device), text_mask], dim=1)
-        bias = key_bias(mask)
+        bias = key_bias(mask, x.dtype)
         hidden = None
         for i, block in enumerate(self.prefix.blocks):
             x = block(x, bias)
@@ -310,7 +311,7 @@ class TinyVLA(nn.Module):
 
     def _make_prefix(self, tokens: Tensor, mask: Tensor) -> Prefix:
         kv = tuple(block.cross_attn.kv(tokens) for block in self.expert.blocks)
-        return Prefix(tokens, mask, kv, key_bias(mask))
+        return Prefix(tokens, mask, kv, key_bias(mask, tokens.dtype))
 
     def slice_prefix(self, prefix: Prefix, rows: int) -> Prefix:
         return Prefix(prefix.tokens[:rows], prefix.mask[:rows], tuple((k[:rows], v[:rows]) for k, v in prefix.kv),
