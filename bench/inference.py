@@ -1,7 +1,10 @@
 """Latency of one action chunk (10 Euler steps, batch 1, one CPU thread) for the tiny VLA,
 plain and with CPG (one negative prompt), and their ratio. Targets: ≤ 10 ms, ratio ≤ 1.25.
 
-    python bench/inference.py [--checkpoint src/delock/assets/generalist] [--repeats 200]
+    python bench/inference.py [--checkpoint src/delock/assets/generalist] [--repeats 200] [--breakdown]
+
+--breakdown also prints where a plain chunk's time goes (image encoding, prefix, one Euler step)
+and how many top-level aten calls a chunk and a step make (the expert is dispatch-bound).
 """
 
 from __future__ import annotations
@@ -25,6 +28,7 @@ def main() -> None:
     ap.add_argument("--checkpoint", type=Path, default=GENERALIST)
     ap.add_argument("--repeats", type=int, default=200)
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--breakdown", action="store_true")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     if (args.checkpoint / "config.json").exists():
@@ -55,6 +59,40 @@ def main() -> None:
     print(f"plain chunk  median {p:.2f} ms (target <= 10)")
     print(f"CPG chunk    median {c:.2f} ms")
     print(f"CPG / plain  {c / p:.3f} (paired median {statistics.median(ratios):.3f}; target <= 1.25)")
+    if args.breakdown:
+        breakdown(model, obs, prompt, args.repeats)
+
+
+def median_ms(fn, repeats: int) -> float:
+    for _ in range(20):
+        fn()
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times) * 1e3
+
+
+def aten_calls(fn) -> int:
+    from torch.profiler import ProfilerActivity, profile
+    with profile(activities=[ProfilerActivity.CPU]) as prof:
+        fn()
+    return sum(1 for e in prof.events() if e.key.startswith("aten::") and e.cpu_parent is None)
+
+
+def breakdown(model: TinyVLA, obs: Observation, prompt: list[str], repeats: int) -> None:
+    with torch.inference_mode():
+        features = model.encode_images(obs)
+        prefix = model.build_prefix(features, prompt, obs.state)
+        x = torch.randn(1, model.horizon, model.action_dim)
+        parts = {"image encoding": lambda: model.encode_images(obs),
+                 "prefix": lambda: model.build_prefix(features, prompt, obs.state),
+                 "one Euler step": lambda: model.velocity(prefix, x, 0.5)}
+        for name, fn in parts.items():
+            print(f"{name:15s} median {median_ms(fn, repeats):.2f} ms")
+        print(f"aten calls: one Euler step {aten_calls(parts['one Euler step'])}, "
+              f"a plain chunk {aten_calls(lambda: sample_chunk(model, obs, prompt))}")
 
 
 if __name__ == "__main__":
