@@ -160,9 +160,8 @@ class ImageFeatures:
 @dataclass(frozen=True)
 class Prefix:
     tokens: Tensor                       # (B, L, width)
-    mask: Tensor                         # (B, L) bool
     kv: tuple[tuple[Tensor, Tensor], ...]  # per expert block: cached cross-attention keys/values
-    bias: Tensor                         # (B, 1, 1, L) the mask as an additive attention bias
+    bias: Tensor                         # (B, 1, 1, L) the key mask as an additive attention bias
 
 
 def time_periods(dim: int) -> Tensor:
@@ -311,11 +310,10 @@ class TinyVLA(nn.Module):
 
     def _make_prefix(self, tokens: Tensor, mask: Tensor) -> Prefix:
         kv = tuple(block.cross_attn.kv(tokens) for block in self.expert.blocks)
-        return Prefix(tokens, mask, kv, key_bias(mask, tokens.dtype))
+        return Prefix(tokens, kv, key_bias(mask, tokens.dtype))
 
     def slice_prefix(self, prefix: Prefix, rows: int) -> Prefix:
-        return Prefix(prefix.tokens[:rows], prefix.mask[:rows], tuple((k[:rows], v[:rows]) for k, v in prefix.kv),
-                      prefix.bias[:rows])
+        return Prefix(prefix.tokens[:rows], tuple((k[:rows], v[:rows]) for k, v in prefix.kv), prefix.bias[:rows])
 
     def velocity(self, prefix: Prefix, x_t: Tensor, t: float | Tensor) -> Tensor:
         batch = x_t.shape[0]
