@@ -206,3 +206,38 @@ def test_grounding_bad_input_is_a_clear_error(model):
         m(TrainBatch(obs, (NOVEL,) * 2, torch.randn(2, 10, 3), grounding=torch.zeros(2, 2)), with_grounding=True)
     with pytest.raises(ValueError, match="grounding_dim"):
         TinyVLAConfig.preset("debug", grounding_dim=-1)
+
+
+def test_token_merge_hands_on_each_block_of_the_encoder_grid_as_one_token():
+    torch.manual_seed(0)
+    cfg = TinyVLAConfig.preset("debug", words=WORDS, token_merge=2)
+    assert (cfg.vision_grid, cfg.grid) == (4, 2)
+    m = TinyVLA(cfg).eval()
+    obs = make_obs(cfg, 2)
+    assert m.encode_images(obs).tokens.shape == (2, len(cfg.cameras) * 4, cfg.width)
+    # The merged token (i, j) is the projection of the encoder's tokens (2i, 2j), (2i, 2j+1),
+    # (2i+1, 2j), (2i+1, 2j+1), concatenated in that order.
+    pixels = torch.rand(1, 3, cfg.image_size, cfg.image_size) * 2 - 1
+    captured = {}
+    m.vision.merge.register_forward_hook(lambda mod, args, out: captured.update(x=args[0]))
+    fine = m.vision.norm
+    fine_tokens = {}
+    fine.register_forward_hook(lambda mod, args, out: fine_tokens.update(x=out))
+    merged = m.vision(pixels)
+    x = fine_tokens["x"][0].view(4, 4, cfg.width)
+    i, j = 1, 0
+    block = torch.cat([x[2 * i, 2 * j], x[2 * i, 2 * j + 1], x[2 * i + 1, 2 * j], x[2 * i + 1, 2 * j + 1]])
+    torch.testing.assert_close(captured["x"][0, i * 2 + j], block)
+    torch.testing.assert_close(merged[0, i * 2 + j], m.vision.merge(block))
+    # The merge projection is part of the visual encoder: the anchor's weights.
+    assert {"vision.merge.weight", "vision.merge.bias"} <= set(m.vision_parameters())
+    # The prefix's attention map is laid out on the merged grid.
+    att = m.prefix_attention(m.encode_images(obs), [NOVEL] * 2, obs.state)
+    assert att.grid == (2, 2)
+
+
+def test_token_merge_must_divide_the_encoder_grid():
+    with pytest.raises(ValueError, match="token_merge"):
+        TinyVLAConfig.preset("debug", words=WORDS, token_merge=3)
+    with pytest.raises(ValueError, match="token_merge"):
+        TinyVLAConfig.preset("debug", words=WORDS, token_merge=0)

@@ -60,6 +60,9 @@ class PretrainConfig:
     # the visual encoder's stride-2 conv channels (None: the size's own); each conv fewer doubles the
     # token grid's side: at 64 px, (16, 48) gives 8 × 8 image tokens per camera instead of 4 × 4
     stem_channels: tuple[int, ...] | None = None
+    # each m × m block of the encoder's grid handed on as one token (None: the size's own, no merge):
+    # with (16, 48), 2 lets the encoder see 8 × 8 while the prefix and the expert get 4 × 4 tokens
+    token_merge: int | None = None
 
     def __post_init__(self) -> None:
         if self.grounding_weight < 0:
@@ -78,6 +81,8 @@ class PretrainConfig:
             raise ValueError("recovery_share applies to the tabletop suite only")
         if self.stem_channels is not None and any(c < 1 for c in self.stem_channels):
             raise ValueError(f"stem_channels must be positive, got {self.stem_channels}")
+        if self.token_merge is not None and self.token_merge < 1:
+            raise ValueError(f"token_merge must be >= 1, got {self.token_merge}")
 
 
 def vocabulary(prompts) -> tuple[str, ...]:
@@ -140,6 +145,8 @@ def run(cfg: PretrainConfig) -> Path:
     if cfg.grounding_weight > 0 and not grounded:
         print(f"  the {cfg.suite} demos carry no grounding labels: training on the flow loss alone")
     stem = {} if cfg.stem_channels is None else {"stem_channels": cfg.stem_channels}
+    if cfg.token_merge is not None:
+        stem["token_merge"] = cfg.token_merge
     model_cfg = TinyVLAConfig.preset(cfg.size, words=words, **data_shapes(data), **stem,
                                      grounding_dim=data.grounding.shape[1] if grounded else 0)
     if cfg.init is None:
@@ -150,7 +157,7 @@ def run(cfg: PretrainConfig) -> Path:
             differ = [f"{f.name}: {getattr(model.cfg, f.name)!r} there, {getattr(model_cfg, f.name)!r} here"
                       for f in dataclasses.fields(model_cfg) if getattr(model.cfg, f.name) != getattr(model_cfg, f.name)]
             raise ValueError(f"--init {cfg.init}: its model config differs from the one these data, --size and "
-                             f"--stem-channels give, so it cannot be continued on them ({'; '.join(differ)})")
+                             f"--stem-channels/--token-merge give, so it cannot be continued on them ({'; '.join(differ)})")
     train_cfg = TrainConfig(steps=cfg.steps, batch_size=cfg.batch_size, lr=cfg.lr, warmup_steps=cfg.warmup_steps,
                             seed=cfg.seed, log_every=50, checkpoint_every=1000, schedule="cosine")
     out = Path(cfg.out)

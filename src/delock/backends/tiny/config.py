@@ -21,6 +21,10 @@ class TinyVLAConfig:
     # Visual encoder (θ_v): convolutional stem + patch embedding to a 4×4 grid per camera, then ViT blocks
     stem_channels: tuple[int, ...] = (16, 32, 48)
     vision_depth: int = 1
+    # Tokens the encoder hands on: each m × m block of its grid becomes one token (concatenated,
+    # then projected: SmolVLM's pixel shuffle), so the encoder sees a fine grid while the prefix
+    # and the expert pay for a coarse one. 1 = no merge.
+    token_merge: int = 1
     # Prefix ("language backbone"): bidirectional over [image tokens; state token; prompt tokens]
     width: int = 64
     heads: int = 4
@@ -41,6 +45,8 @@ class TinyVLAConfig:
             raise ValueError(
                 f"image_size {self.image_size} must be divisible by 2^{len(self.stem_channels) + 1} (the stem's strides)"
             )
+        if self.token_merge < 1 or grid % self.token_merge:
+            raise ValueError(f"token_merge={self.token_merge} must be >= 1 and divide the encoder's grid ({grid})")
         for name in ("width", "expert_width"):
             if getattr(self, name) % self.heads:
                 raise ValueError(f"{name}={getattr(self, name)} must be divisible by heads={self.heads}")
@@ -51,9 +57,14 @@ class TinyVLAConfig:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
 
     @property
-    def grid(self) -> int:
-        """Side of the token grid per camera."""
+    def vision_grid(self) -> int:
+        """Side of the visual encoder's own token grid per camera."""
         return self.image_size // 2 ** (len(self.stem_channels) + 1)
+
+    @property
+    def grid(self) -> int:
+        """Side of the token grid per camera that the prefix sees (after `token_merge`)."""
+        return self.vision_grid // self.token_merge
 
     @classmethod
     def preset(cls, name: str, **overrides: Any) -> "TinyVLAConfig":

@@ -139,16 +139,25 @@ class VisionEncoder(nn.Module):
             channels = c
         layers.append(nn.Conv2d(channels, cfg.width, kernel_size=2, stride=2))  # patch embedding
         self.stem = nn.Sequential(*layers)
-        self.pos = nn.Parameter(torch.randn(cfg.grid * cfg.grid, cfg.width) * 0.02)
+        self.pos = nn.Parameter(torch.randn(cfg.vision_grid ** 2, cfg.width) * 0.02)
         self.blocks = nn.ModuleList(Block(cfg.width, cfg.heads, cfg.mlp_ratio) for _ in range(cfg.vision_depth))
         self.norm = nn.LayerNorm(cfg.width)
+        self.grid, self.merge_factor = cfg.vision_grid, cfg.token_merge
+        if cfg.token_merge > 1:
+            self.merge = nn.Linear(cfg.token_merge ** 2 * cfg.width, cfg.width)
 
     def forward(self, images: Tensor) -> Tensor:
-        """(N, 3, H, W) float in [-1, 1] -> (N, grid², width)."""
+        """(N, 3, H, W) float in [-1, 1] -> (N, (vision_grid / token_merge)², width)."""
         x = self.stem(images).flatten(2).transpose(1, 2) + self.pos
         for block in self.blocks:
             x = block(x)
-        return self.norm(x)
+        x = self.norm(x)
+        if self.merge_factor == 1:
+            return x
+        # Each m × m block of the grid -> one token: its m² tokens side by side, then projected.
+        n, g, m, w = x.shape[0], self.grid, self.merge_factor, x.shape[-1]
+        x = x.view(n, g // m, m, g // m, m, w).permute(0, 1, 3, 2, 4, 5).reshape(n, (g // m) ** 2, m * m * w)
+        return self.merge(x)
 
 
 @dataclass(frozen=True)
