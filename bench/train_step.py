@@ -1,0 +1,63 @@
+"""Time of one pre-training step of the tiny VLA (batch 32, flow + grounding loss, forward +
+backward + AdamW, one CPU thread) for the image-token grids `delock pretrain` can build:
+v4's 4 × 4, 8 × 8 (`--stem-channels 16 48`) and 8 × 8 merged to 4 × 4 (`--token-merge 2`).
+Prints medians and the ratio to 4 × 4 (the ratio is what carries across machines).
+
+    python bench/train_step.py [--steps 25] [--batch 32]
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+
+import torch
+
+from delock.backends.tiny import TinyVLA, TinyVLAConfig
+from delock.policy import Observation, TrainBatch
+from delock.pretrain import vocabulary
+
+GRIDS = {
+    "4x4 (v4)": {},
+    "8x8": {"stem_channels": (16, 48)},
+    "8x8 merged to 4x4 (v5)": {"stem_channels": (16, 48), "token_merge": 2},
+}
+
+
+def step_times(overrides: dict, steps: int, batch: int) -> tuple[int, list[float]]:
+    torch.manual_seed(0)
+    cfg = TinyVLAConfig.preset("base", words=vocabulary([]), grounding_dim=4, **overrides)
+    model = TinyVLA(cfg).train()
+    optimizer = torch.optim.AdamW(model.parameters(), lr=1e-3)
+    images = {c: torch.randint(0, 256, (batch, cfg.image_size, cfg.image_size, 3), dtype=torch.uint8)
+              for c in cfg.cameras}
+    data = TrainBatch(Observation(images, torch.randn(batch, cfg.state_dim)), ("put red mug on plate",) * batch,
+                      torch.randn(batch, cfg.horizon, cfg.action_dim), grounding=torch.randn(batch, 4))
+    times = []
+    for _ in range(steps + 5):  # the first 5 warm up the allocator
+        t0 = time.perf_counter()
+        flow, ground = model(data, with_grounding=True)
+        (flow.mean() + 5 * ground.mean()).backward()
+        optimizer.step()
+        optimizer.zero_grad()
+        times.append(time.perf_counter() - t0)
+    return sum(p.numel() for p in model.parameters()), times[5:]
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--steps", type=int, default=25)
+    ap.add_argument("--batch", type=int, default=32)
+    args = ap.parse_args()
+    torch.set_num_threads(1)
+    base = None
+    for name, overrides in GRIDS.items():
+        params, times = step_times(overrides, args.steps, args.batch)
+        median = statistics.median(times) * 1e3
+        base = base or median
+        print(f"{name:24s} {params:8,d} parameters  median {median:6.1f} ms/step  ratio to 4x4 {median / base:.2f}")
+
+
+if __name__ == "__main__":
+    main()
