@@ -16,7 +16,7 @@ import torch
 
 from delock.backends.tiny import TinyVLA, TinyVLAConfig
 from delock.policy import Observation, TrainBatch
-from delock.pretrain import vocabulary
+from delock.pretrain import grounded_flow_loss, vocabulary
 
 GRIDS = {
     "4x4 (v4)": {},
@@ -34,11 +34,11 @@ def step_times(overrides: dict, steps: int, batch: int) -> tuple[int, list[float
               for c in cfg.cameras}
     data = TrainBatch(Observation(images, torch.randn(batch, cfg.state_dim)), ("put red mug on plate",) * batch,
                       torch.randn(batch, cfg.horizon, cfg.action_dim), grounding=torch.randn(batch, 4))
+    loss_fn = grounded_flow_loss(5.0)  # delock pretrain's loss at its default weight
     times = []
     for _ in range(steps + 5):  # the first 5 warm up the allocator
         t0 = time.perf_counter()
-        flow, ground = model(data, with_grounding=True)
-        (flow.mean() + 5 * ground.mean()).backward()
+        loss_fn(model, data, None)[0].backward()
         optimizer.step()
         optimizer.zero_grad()
         times.append(time.perf_counter() - t0)

@@ -220,9 +220,8 @@ def test_token_merge_hands_on_each_block_of_the_encoder_grid_as_one_token():
     pixels = torch.rand(1, 3, cfg.image_size, cfg.image_size) * 2 - 1
     captured = {}
     m.vision.merge.register_forward_hook(lambda mod, args, out: captured.update(x=args[0]))
-    fine = m.vision.norm
     fine_tokens = {}
-    fine.register_forward_hook(lambda mod, args, out: fine_tokens.update(x=out))
+    m.vision.norm.register_forward_hook(lambda mod, args, out: fine_tokens.update(x=out))
     merged = m.vision(pixels)
     x = fine_tokens["x"][0].view(4, 4, cfg.width)
     i, j = 1, 0

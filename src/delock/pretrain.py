@@ -144,10 +144,8 @@ def run(cfg: PretrainConfig) -> Path:
     grounded = cfg.grounding_weight > 0 and data.grounding is not None
     if cfg.grounding_weight > 0 and not grounded:
         print(f"  the {cfg.suite} demos carry no grounding labels: training on the flow loss alone")
-    stem = {} if cfg.stem_channels is None else {"stem_channels": cfg.stem_channels}
-    if cfg.token_merge is not None:
-        stem["token_merge"] = cfg.token_merge
-    model_cfg = TinyVLAConfig.preset(cfg.size, words=words, **data_shapes(data), **stem,
+    vision = {k: v for k, v in (("stem_channels", cfg.stem_channels), ("token_merge", cfg.token_merge)) if v is not None}
+    model_cfg = TinyVLAConfig.preset(cfg.size, words=words, **data_shapes(data), **vision,
                                      grounding_dim=data.grounding.shape[1] if grounded else 0)
     if cfg.init is None:
         model = TinyVLA(model_cfg)
