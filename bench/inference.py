@@ -1,8 +1,11 @@
 """Latency of one action chunk (10 Euler steps, batch 1, one CPU thread) for the tiny VLA,
 plain and with CPG (one negative prompt), and their ratio. Targets: ≤ 10 ms, ratio ≤ 1.25.
 
-    python bench/inference.py [--checkpoint src/delock/assets/generalist] [--repeats 200] [--breakdown]
+    python bench/inference.py [--checkpoint src/delock/assets/generalist] [--repeats 200] [--compiled]
+                              [--breakdown]
 
+--compiled also times `sample_chunk(compiled=True)` (the Euler loop under torch.compile), interleaved
+with the eager runs, after compiling both graphs (plain and CPG; their compile time is printed).
 --breakdown also prints where a plain chunk's time goes (image encoding, prefix, one Euler step)
 and how many top-level aten calls a chunk and a step make (the expert is dispatch-bound).
 """
@@ -28,6 +31,7 @@ def main() -> None:
     ap.add_argument("--checkpoint", type=Path, default=GENERALIST)
     ap.add_argument("--repeats", type=int, default=200)
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--compiled", action="store_true")
     ap.add_argument("--breakdown", action="store_true")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
@@ -42,23 +46,37 @@ def main() -> None:
     guided = GuidanceConfig(scale=1.5, negative_prompts=("put mug on left plate",))
     prompt = ["put mug on right plate"]
 
-    def timed(guidance) -> float:
+    def timed(guidance, compiled: bool) -> float:
         t0 = time.perf_counter()
-        sample_chunk(model, obs, prompt, guidance)
+        sample_chunk(model, obs, prompt, guidance, compiled=compiled)
         return time.perf_counter() - t0
 
+    modes = [False, True] if args.compiled else [False]
+    if args.compiled:
+        for guidance in (None, guided):
+            t0 = time.perf_counter()
+            timed(guidance, True)
+            print(f"compiling ({'CPG' if guidance else 'plain'}) took {time.perf_counter() - t0:.1f} s")
     for _ in range(20):  # warm-up
-        timed(None), timed(guided)
-    plain, cpg = [], []
-    for _ in range(args.repeats):  # interleaved, so machine load hits both alike
-        plain.append(timed(None))
-        cpg.append(timed(guided))
-    p, c = statistics.median(plain) * 1e3, statistics.median(cpg) * 1e3
-    ratios = [b / a for a, b in zip(plain, cpg)]
+        for compiled in modes:
+            timed(None, compiled), timed(guided, compiled)
+    times = {(c, g): [] for c in modes for g in (False, True)}
+    for _ in range(args.repeats):  # interleaved, so machine load hits every kind alike
+        for compiled in modes:
+            times[compiled, False].append(timed(None, compiled))
+            times[compiled, True].append(timed(guided, compiled))
     print(f"parameters {sum(x.numel() for x in model.parameters()):,}, threads {args.threads}")
-    print(f"plain chunk  median {p:.2f} ms (target <= 10)")
-    print(f"CPG chunk    median {c:.2f} ms")
-    print(f"CPG / plain  {c / p:.3f} (paired median {statistics.median(ratios):.3f}; target <= 1.25)")
+    for compiled in modes:
+        plain, cpg = times[compiled, False], times[compiled, True]
+        p, c = statistics.median(plain) * 1e3, statistics.median(cpg) * 1e3
+        ratios = [b / a for a, b in zip(plain, cpg)]
+        name = "compiled" if compiled else "eager"
+        print(f"{name:8s} plain chunk  median {p:.2f} ms (target <= 10)")
+        print(f"{name:8s} CPG chunk    median {c:.2f} ms")
+        print(f"{name:8s} CPG / plain  {c / p:.3f} (paired median {statistics.median(ratios):.3f}; target <= 1.25)")
+    if args.compiled:
+        paired = [c / e for c, e in zip(times[True, False], times[False, False])]
+        print(f"compiled / eager, plain chunk: paired median {statistics.median(paired):.3f}")
     if args.breakdown:
         breakdown(model, obs, prompt, args.repeats)
 

@@ -177,6 +177,16 @@ def test_trained_prompt_equals_unguided_sampling_and_novel_prompts_get_cpg(model
     np.testing.assert_allclose(other, reference(model, novel, NOVEL, cpg_other, 7), rtol=0, atol=1e-6)
 
 
+def test_a_compiled_server_warms_up_and_samples_what_the_eager_one_does(model):
+    compiled = ServedPolicy(model, {"negative_prompts": [TRAINED]}, guidance_scale=2.0, flow_steps=2, compiled=True)
+    eager = ServedPolicy(model, {"negative_prompts": [TRAINED]}, guidance_scale=2.0, flow_steps=2)
+    assert compiled.warm_up() > 0
+    for over in ({}, {"guidance_scale": 1}):
+        obs = {**tabletop_obs(model, seed=3), **over}
+        np.testing.assert_allclose(compiled.infer(compiled.parse(obs))[0], eager.infer(eager.parse(obs))[0],
+                                   rtol=0, atol=1e-5)
+
+
 def test_batched_request_returns_one_chunk_per_row(model, served):
     actions, _ = served.infer(served.parse(tabletop_obs(model, rows=3, seed=1)))
     assert actions.shape == (3, model.horizon, model.action_dim)

@@ -89,6 +89,17 @@ def test_rows_are_independent_under_guidance(model):
     assert torch.allclose(full[1:2], alone, atol=1e-5)
 
 
+def test_compiled_sampling_equals_eager_sampling(model):
+    # 3 steps with guidance on for t <= 0.5 only: the compiled loop holds both a plain and a guided step
+    obs = make_obs(model.cfg, 1)
+    noise = torch.randn(1, 10, 3, generator=torch.Generator().manual_seed(4))
+    g = GuidanceConfig(2.0, (TRAINED,), interval=(0.0, 0.5))
+    eager = sample_chunk(model, obs, [NOVEL], g, noise=noise, num_steps=3)
+    compiled = sample_chunk(model, obs, [NOVEL], g, noise=noise, num_steps=3, compiled=True)
+    assert torch.allclose(compiled, eager, atol=1e-5)
+    assert not torch.allclose(eager, sample_chunk(model, obs, [NOVEL], noise=noise, num_steps=3), atol=1e-4)
+
+
 def test_masked_camera_is_ignored(model):
     obs = make_obs(model.cfg, 2)
     masks = {"third_person": torch.tensor([False, False]), "wrist": torch.tensor([True, True])}

@@ -15,6 +15,7 @@ steps, reusing that prefix at every step.
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any, Protocol, runtime_checkable
@@ -144,11 +145,18 @@ def sample_chunk(
     noise: Tensor | None = None,
     num_steps: int = 10,
     generator: torch.Generator | None = None,
+    compiled: bool = False,
 ) -> Tensor:
     """Sample one action chunk per row of `obs` for `prompts` (τ⁺), optionally with CPG.
 
     With guidance, the negative prompts (τ⁻, e.g. the trained prompt) are taken from the
     config; every row uses the same negatives. The noise is shared by all prompt groups.
+
+    compiled: run the Euler loop (the expert's steps, CPG included) through `torch.compile`
+    (`compiled_integrate`). Same result to float rounding; at batch 1 on a CPU the loop is
+    dispatch-bound and compiling it removes most of that (bench/inference.py). The first call
+    for each new batch size, guidance setting, step count or policy compiles (tens of seconds on
+    a CPU, which needs a C++ compiler); past torch's recompile limit those calls run eagerly.
     """
     guidance = guidance or GuidanceConfig()
     batch = obs.batch_size
@@ -164,6 +172,16 @@ def sample_chunk(
     prefix = policy.build_prefix(
         policy.stack_features(features, groups), stacked_prompts, obs.state.repeat(groups, 1)
     )
+    integrate = compiled_integrate() if compiled else integrate_chunk
+    return integrate(policy, prefix, noise, guidance, groups, num_steps)
+
+
+def integrate_chunk(policy: FlowVLA, prefix: Any, noise: Tensor, guidance: GuidanceConfig, groups: int,
+                    num_steps: int) -> Tensor:
+    """The Euler loop of `sample_chunk`: the (guided) velocity field over a prefix built for
+    `groups` stacked prompt groups, from `noise` (B rows) to the action chunk. Tensors only past
+    the prefix, so `torch.compile` can trace the whole loop (prompts are tokenized before)."""
+    batch = noise.shape[0]
 
     def velocity_fn(x: Tensor, t: float) -> Tensor:
         # x has k·B rows for the first k prompt groups (only the positive when guidance is off).
@@ -172,3 +190,11 @@ def sample_chunk(
 
     field = guided_velocity(velocity_fn, guidance, batch) if groups > 1 else velocity_fn
     return euler_sample(field, noise, num_steps=num_steps)
+
+
+@functools.cache
+def compiled_integrate():
+    """`integrate_chunk` under `torch.compile` (inductor), built on first use: importing dynamo
+    costs a second that eager users should not pay. Static shapes: at batch 1 a dynamic-shape
+    graph would give back part of what compiling gains."""
+    return torch.compile(integrate_chunk, dynamic=False)

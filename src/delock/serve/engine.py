@@ -73,7 +73,7 @@ class ServedPolicy:
     def __init__(self, model: TinyVLA, metadata: Mapping[str, Any], *, guidance_scale: float | None = None,
                  negative_prompts: Sequence[str] = (), interval: tuple[float, float] = (0.0, 1.0),
                  rescale: float = 0.0, preset: str = "auto", flow_steps: int = 10, seed: int = 0,
-                 max_batch: int = 64, checkpoint: str = ""):
+                 max_batch: int = 64, checkpoint: str = "", compiled: bool = False):
         if preset not in PRESETS:
             raise ValueError(f"unknown preset {preset!r}; choose from {PRESETS}")
         if flow_steps < 1 or max_batch < 1:
@@ -93,6 +93,7 @@ class ServedPolicy:
         self.flow_steps = flow_steps
         self.max_batch = max_batch
         self.checkpoint = checkpoint
+        self.compiled = compiled  # the Euler loop under torch.compile (sample_chunk(compiled=True))
         self._generator = torch.Generator().manual_seed(seed)  # used by the inference thread only
 
     @classmethod
@@ -172,10 +173,24 @@ class ServedPolicy:
         if guidance.never_active or all(p in guidance.negative_prompts for p in request.prompts):
             guidance = None
         start = time.perf_counter()
-        chunk = sample_chunk(self.model, obs, list(request.prompts), guidance, noise=noise, num_steps=self.flow_steps)
+        chunk = sample_chunk(self.model, obs, list(request.prompts), guidance, noise=noise, num_steps=self.flow_steps,
+                             compiled=self.compiled)
         infer_ms = (time.perf_counter() - start) * 1000
         actions = chunk.numpy().astype(np.float32, copy=False)
         return (actions if request.arrays.batch is not None else actions[0]), infer_ms
+
+    def warm_up(self) -> float:
+        """Run one batch-1 request with the server's guidance and one without, so that a compiled
+        server compiles both graphs before its first client instead of stalling that request by
+        tens of seconds. Returns the seconds it took."""
+        cfg = self.model.cfg
+        image = np.zeros((1, cfg.image_size, cfg.image_size, 3), np.uint8)
+        arrays = PresetArrays(tuple(image for _ in cfg.cameras), np.zeros((1, cfg.state_dim), np.float32),
+                              tuple(None for _ in cfg.cameras), batch=None)
+        start = time.perf_counter()
+        for guidance in {self.guidance, dataclasses.replace(self.guidance, scale=1.0)}:
+            self.infer(Request(arrays, ("warm up",), guidance, seed=0))
+        return time.perf_counter() - start
 
     # ---- the metadata frame --------------------------------------------------------------------
     def metadata(self) -> dict[str, Any]:

@@ -70,6 +70,7 @@ class ServeConfig:
     max_frame_mib: float = 16.0
     max_batch: int = 64
     threads: int = 1                       # torch threads of the inference thread
+    compile: bool = False                  # the Euler loop under torch.compile, compiled before listening
 
     def __post_init__(self) -> None:
         if self.preset not in PRESETS:
@@ -94,6 +95,10 @@ class PolicyServer:
         # torch's thread count is set where the model runs (OpenMP settings are per thread)
         self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="delock-infer",
                                             initializer=torch.set_num_threads, initargs=(threads,))
+
+    def warm_up(self) -> float:
+        """`ServedPolicy.warm_up` on the inference thread, where requests will run."""
+        return self._executor.submit(self.policy.warm_up).result()
 
     def _process_request(self, connection: ServerConnection, request: Request) -> Response | None:
         if request.path == "/healthz":
@@ -164,10 +169,14 @@ def run(cfg: ServeConfig) -> None:
     policy = ServedPolicy.load(cfg.checkpoint, guidance_scale=cfg.guidance_scale,
                                negative_prompts=cfg.negative_prompt, interval=cfg.guidance_interval,
                                rescale=cfg.guidance_rescale, preset=cfg.preset, flow_steps=cfg.flow_steps,
-                               seed=cfg.seed, max_batch=cfg.max_batch)
+                               seed=cfg.seed, max_batch=cfg.max_batch, compiled=cfg.compile)
     api_key = cfg.api_key if cfg.api_key is not None else (os.environ.get(API_KEY_ENV) or None)
     server = PolicyServer(policy, api_key, max_frame_bytes=int(cfg.max_frame_mib * (1 << 20)), threads=cfg.threads)
     g = policy.guidance
+    if cfg.compile:
+        print("delock serve: compiling the sampler (batch 1, w = 1 and the server's w) ...", flush=True)
+        seconds = server.warm_up()
+        print(f"delock serve: compiled in {seconds:.0f} s", flush=True)
     if not _loopback(cfg.host) and api_key is None:
         print(f"delock serve: warning: listening on {cfg.host} without an API key", flush=True)
 
