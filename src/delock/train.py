@@ -76,6 +76,14 @@ def flow_bc_loss(model: nn.Module, batch: TrainBatch, generator: torch.Generator
     return model(batch, generator).mean(), {}
 
 
+def adamw(groups: list[dict], lr: float) -> torch.optim.AdamW:
+    """AdamW with the fused kernel where torch has one (CPU, CUDA). torch's default on a CPU is
+    the per-tensor loop, ~10 ms a step for the tiny model's 129 tensors, against ~1 ms fused
+    (bench/train_step.py): about a tenth of a pre-training step."""
+    params = [p for g in groups for p in g["params"]]
+    return torch.optim.AdamW(groups, lr=lr, fused=all(p.device.type in ("cpu", "cuda") for p in params))
+
+
 def _lr_lambda(cfg: TrainConfig) -> Callable[[int], float]:
     """Linear warm-up, then constant or cosine decay to 10% of the peak."""
 
@@ -133,7 +141,7 @@ def train(
         groups.append({"params": list(extra_parameters), "weight_decay": cfg.weight_decay, "lr": cfg.lr})
     if not any(g["params"] for g in groups):
         raise ValueError("no trainable parameters: the recipe froze everything")
-    optimizer = torch.optim.AdamW(groups, lr=cfg.lr)
+    optimizer = adamw(groups, lr=cfg.lr)
     scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, _lr_lambda(cfg))
     trainable = [p for g in groups for p in g["params"]]
 
