@@ -1,6 +1,10 @@
 """The trainer: resume reproduces the uninterrupted run, the anchor acts, bad setups fail."""
 
 import json
+import os
+import subprocess
+import sys
+from pathlib import Path
 
 import pytest
 import torch
@@ -8,6 +12,8 @@ import torch
 from delock.anchor import DriftAnchor
 from delock.backends.tiny import TinyVLA, TinyVLAConfig
 from delock.policy import Observation, TrainBatch
+from delock.batches import shard_batch
+from delock.checkpoint import load_tensors
 from delock.train import TrainConfig, read_metrics, train
 
 WORDS = ("put", "mug", "on", "plate")
@@ -85,6 +91,46 @@ def test_bad_setups_fail_clearly(tmp_path):
         train(model, data, TrainConfig(steps=1), tmp_path / "b", progress=False)
     with pytest.raises(ValueError):
         TrainConfig(steps=0)
+
+
+def test_shard_batch_splits_rows_in_order_and_refuses_uneven_shares():
+    data = SyntheticBatches(fresh_model().cfg).batch(0, 6, 0)
+    shards = [shard_batch(data, r, 3) for r in range(3)]
+    assert [s.prompts for s in shards] == [data.prompts[0:2], data.prompts[2:4], data.prompts[4:6]]
+    for cam, img in data.obs.images.items():
+        assert torch.equal(torch.cat([s.obs.images[cam] for s in shards]), img)
+    assert torch.equal(torch.cat([s.actions for s in shards]), data.actions)
+    assert shard_batch(data, 0, 1) is data
+    with pytest.raises(ValueError, match="equal share"):
+        shard_batch(data, 0, 4)
+    with pytest.raises(ValueError, match="equal share"):
+        shard_batch(data, 2, 2)
+
+
+def test_two_processes_train_what_one_process_trains(tmp_path):
+    # Each process trains on its half of every batch and DDP averages the gradients, so with a
+    # noise-free loss two processes must end at one process's weights and log its losses.
+    import ddp_train
+
+    ddp_train.run(str(tmp_path / "one"))
+    script = Path(__file__).with_name("ddp_train.py")
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(script.parent), os.environ.get("PYTHONPATH", "")])}
+    subprocess.run([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", "2",
+                    str(script), str(tmp_path / "two")], check=True, env=env, timeout=300)
+    one, two = (load_tensors(tmp_path / d / "checkpoint" / "model.safetensors") for d in ("one", "two"))
+    assert one.keys() == two.keys()
+    for name in one:
+        assert torch.allclose(one[name], two[name], atol=1e-5), name
+    rows_one, rows_two = read_metrics(tmp_path / "one"), read_metrics(tmp_path / "two")
+    assert [r["step"] for r in rows_two] == [r["step"] for r in rows_one] == [2, 4, 6]
+    assert [r["loss"] for r in rows_two] == pytest.approx([r["loss"] for r in rows_one], rel=1e-5)
+    steps, rows = ddp_train.CONFIG.steps, ddp_train.CONFIG.batch_size
+    assert (tmp_path / "one" / "rows_seen.0").read_text() == str(steps * rows)
+    for rank in (0, 1):  # each its share of every batch, not the whole batch twice over
+        assert (tmp_path / "two" / f"rows_seen.{rank}").read_text() == str(steps * rows // 2)
+    torch.manual_seed(0)
+    start = ddp_train.Regressor().state_dict()
+    assert any(not torch.allclose(one[n], start[n], atol=1e-3) for n in one), "training must move the weights"
 
 
 def test_resume_refuses_a_different_config(tmp_path):

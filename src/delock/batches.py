@@ -35,6 +35,24 @@ def train_batch_from_numpy(batch: Mapping[str, Any]) -> TrainBatch:
     )
 
 
+def shard_batch(batch: TrainBatch, rank: int, world: int) -> TrainBatch:
+    """Process `rank`'s contiguous share of a batch split over `world` processes (data parallel)."""
+    rows = len(batch.prompts)
+    if not 0 <= rank < world or rows % world:
+        raise ValueError(f"cannot give process {rank} of {world} an equal share of a batch of {rows} rows")
+    if world == 1:
+        return batch
+    part = slice(rank * rows // world, (rank + 1) * rows // world)
+    obs = batch.obs
+    return TrainBatch(
+        obs=Observation(images={c: v[part] for c, v in obs.images.items()}, state=obs.state[part],
+                        image_masks=None if obs.image_masks is None else {c: m[part] for c, m in obs.image_masks.items()}),
+        prompts=batch.prompts[part],
+        actions=batch.actions[part],
+        grounding=None if batch.grounding is None else batch.grounding[part],
+    )
+
+
 @dataclass(frozen=True)
 class DatasetBatches:
     """A BatchSource over demo datasets: the batch of a step depends only on (seed, step).

@@ -13,8 +13,12 @@ named), so a scene's layout cannot stand in for its words. See docs/model_card.m
 is needed.
 
 Writes <out>/model (config.json + model.safetensors + metadata.json), the trainer's
-metrics.jsonl and loss.png, and the demo data's manifest. The shipped checkpoint in
+metrics.jsonl and loss.png. The shipped checkpoint in
 delock/assets/generalist was produced by this command (see docs/model_card.md).
+
+Data parallel over processes (`torchrun --nproc-per-node 2 -m delock.cli pretrain …` or
+`accelerate launch`): every process generates the same demos, each trains on its share of every
+batch (delock.train), and the main process writes the outputs.
 """
 
 from __future__ import annotations
@@ -128,6 +132,8 @@ def data_shapes(data) -> dict:
 
 
 def run(cfg: PretrainConfig) -> Path:
+    from accelerate import PartialState
+
     from delock.suites import registry
 
     torch.set_num_threads(cfg.threads)
@@ -176,7 +182,9 @@ def run(cfg: PretrainConfig) -> Path:
         "date": time.strftime("%Y-%m-%d"),
         "parameters": sum(p.numel() for p in model.parameters()),
     }
-    model.eval().save_pretrained(out / "model", metadata=meta)
-    plot_loss_curve(out)
-    print(f"saved {out / 'model'} after {wall / 60:.1f} min")
+    meta["processes"] = PartialState().num_processes
+    if PartialState().is_main_process:  # under accelerate launch / torchrun every process gets here
+        model.eval().save_pretrained(out / "model", metadata=meta)
+        plot_loss_curve(out)
+        print(f"saved {out / 'model'} after {wall / 60:.1f} min")
     return out / "model"

@@ -2,9 +2,13 @@
 
 AdamW, grad-norm clip, linear warm-up then constant LR, no EMA (the benchmark's post-training
 settings; pre-training may decay the LR with a cosine).
-Runs unchanged under `accelerate launch` (the model is called through its forward so DDP
-sees it). Each step's batch and flow noise are derived from (seed, step) alone, so a run that
-is killed and resumed from its last checkpoint reproduces the uninterrupted loss curve.
+Runs under `accelerate launch` / `torchrun` (DDP; the model is called through its forward so DDP
+sees it): every process draws the same global batch of `batch_size` rows and trains on its own
+contiguous share of them (`shard_batch`), so a 2-process run sees the samples a 1-process run
+sees, in half the compute per process. Each step's batch and flow noise are derived from (seed,
+step, process) alone, so a run that is killed and resumed from its last checkpoint reproduces
+the uninterrupted loss curve (resumed with as many processes). The main process alone writes metrics.jsonl (losses averaged over
+the processes) and checkpoints.
 
 Run directory layout:
     metrics.jsonl        one JSON object per logged step (loss, anchor penalty, vision drift, lr)
@@ -13,6 +17,7 @@ Run directory layout:
 
 from __future__ import annotations
 
+import contextlib
 import io
 import json
 import math
@@ -29,6 +34,7 @@ from torch import Tensor, nn
 from delock.anchor import DriftAnchor, optimizer_param_groups, param_group_table
 from delock.checkpoint import (CheckpointError, atomic_write_bytes, atomic_write_json, load_into, load_tensors,
                                read_json, replace_dir, save_tensors)
+from delock.batches import shard_batch
 from delock.policy import TrainBatch
 
 
@@ -98,8 +104,9 @@ def _lr_lambda(cfg: TrainConfig) -> Callable[[int], float]:
     return factor
 
 
-def _step_seed(seed: int, step: int) -> int:
-    return (seed * 1_000_003 + step * 7_919 + 17) % (2**63 - 1)
+def _step_seed(seed: int, step: int, rank: int = 0) -> int:
+    # rank 0's seeds are those of a single-process run; other ranks' never meet them (step < 1e7)
+    return (seed * 1_000_003 + step * 7_919 + 17 + rank * 104_729_000_003) % (2**63 - 1)
 
 
 def _checkpoint_dir(run_dir: Path) -> Path | None:
@@ -136,6 +143,9 @@ def train(
     if cfg.anchor_lambda > 0 and anchor is None:
         raise ValueError("anchor_lambda > 0 needs a DriftAnchor on the visual encoder")
     accelerator = Accelerator(cpu=not torch.cuda.is_available())
+    rank, world, main = accelerator.process_index, accelerator.num_processes, accelerator.is_main_process
+    if cfg.batch_size % world:
+        raise ValueError(f"batch_size {cfg.batch_size} does not split over {world} processes")
     groups = optimizer_param_groups(model, anchor=anchor, weight_decay=cfg.weight_decay, lr=cfg.lr)
     if extra_parameters:
         groups.append({"params": list(extra_parameters), "weight_decay": cfg.weight_decay, "lr": cfg.lr})
@@ -162,22 +172,22 @@ def train(
         optimizer.load_state_dict(opt_state["optimizer"])
         scheduler.load_state_dict(opt_state["scheduler"])
         start = int(state["step"])
-    elif resume and (run_dir / "metrics.jsonl").exists():
-        (run_dir / "metrics.jsonl").unlink()  # a run that never checkpointed starts over
-    _truncate_metrics(run_dir / "metrics.jsonl", start)
-
-    if accelerator.is_main_process and start == 0:
-        (run_dir / "param_groups.txt").write_text(param_group_table(model, anchor=anchor) + "\n")
+    if main:
+        if ckpt is None and resume and (run_dir / "metrics.jsonl").exists():
+            (run_dir / "metrics.jsonl").unlink()  # a run that never checkpointed starts over
+        _truncate_metrics(run_dir / "metrics.jsonl", start)
+        if start == 0:
+            (run_dir / "param_groups.txt").write_text(param_group_table(model, anchor=anchor) + "\n")
     model, optimizer = accelerator.prepare(model, optimizer)
     model.train()
     end = cfg.steps if stop_after is None else min(cfg.steps, start + stop_after)
-    bar = tqdm(range(start, end), initial=start, total=cfg.steps, disable=not progress or not accelerator.is_main_process,
+    bar = tqdm(range(start, end), initial=start, total=cfg.steps, disable=not progress or not main,
                desc=run_dir.name, dynamic_ncols=True)
     t0 = time.time()
-    with open(run_dir / "metrics.jsonl", "a") as log:
+    with open(run_dir / "metrics.jsonl", "a") if main else contextlib.nullcontext() as log:
         for step in bar:
-            generator = torch.Generator().manual_seed(_step_seed(cfg.seed, step))
-            batch = data.batch(step, cfg.batch_size, cfg.seed)
+            generator = torch.Generator().manual_seed(_step_seed(cfg.seed, step, rank))
+            batch = shard_batch(data.batch(step, cfg.batch_size, cfg.seed), rank, world)
             loss, metrics = loss_fn(model, batch, generator)
             total = loss
             penalty = None
@@ -196,18 +206,23 @@ def train(
                 anchor.decoupled_step(lr, cfg.anchor_lambda)
             done = step + 1
             if done % cfg.log_every == 0 or done == cfg.steps:
-                row = {"step": done, "loss": loss.item(), "lr": lr, "grad_norm": float(grad_norm),
-                       "elapsed_s": round(time.time() - t0, 3), **metrics}
+                losses = {"loss": loss.item(), **metrics}
+                if world > 1:  # every process logs at the same steps, so all reach this reduce
+                    mean = accelerator.reduce(torch.tensor(list(losses.values()), device=accelerator.device), "mean")
+                    losses = dict(zip(losses, mean.tolist()))
+                row = {"step": done, **losses, "lr": lr, "grad_norm": float(grad_norm),
+                       "elapsed_s": round(time.time() - t0, 3)}
                 if penalty is not None:
                     row["anchor_penalty"] = penalty.item()
                 if anchor is not None:
                     s = anchor.stats()
                     row["vision_drift"] = s["total"]["drift"]
                     row["vision_rel_drift"] = s["total"]["relative"]
-                log.write(json.dumps(row) + "\n")
-                log.flush()
+                if main:
+                    log.write(json.dumps(row) + "\n")
+                    log.flush()
                 bar.set_postfix(loss=f"{row['loss']:.4f}")
-            if accelerator.is_main_process and (done % cfg.checkpoint_every == 0 or done == cfg.steps):
+            if main and (done % cfg.checkpoint_every == 0 or done == cfg.steps):
                 _save_checkpoint(run_dir, accelerator.unwrap_model(model), optimizer, scheduler, done, cfg,
                                  extra_parameters)
     bar.close()
