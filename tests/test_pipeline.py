@@ -122,6 +122,23 @@ def test_pretrain_on_tabletop_trains_the_grounding_head(tmp_path):
         PretrainConfig(suite="libero", recovery_share=0.5)
     with pytest.raises(ValueError, match="stem_channels must be positive"):
         PretrainConfig(stem_channels=(16, 0))
+    with pytest.raises(ValueError, match="processes must be >= 1"):
+        PretrainConfig(processes=0)
+    with pytest.raises(ValueError, match="does not split over 3 processes"):
+        PretrainConfig(processes=3)
+
+
+def test_pretrain_on_two_processes_writes_one_model_and_one_log(tmp_path):
+    """`--processes 2` launches two data-parallel processes; the main one alone writes."""
+    from delock.cli import main
+
+    main(["pretrain", "--episodes", "4", "--steps", "4", "--batch-size", "4", "--warmup-steps", "1",
+          "--size", "debug", "--processes", "2", "--out", str(tmp_path / "g")])
+    meta = json.loads((tmp_path / "g" / "model" / "metadata.json").read_text())
+    assert meta["processes"] == 2 and meta["pretrain"]["processes"] == 2
+    rows = [json.loads(line) for line in (tmp_path / "g" / "metrics.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in rows] == [4]  # log_every 50: the last step only, written once
+    assert TinyVLA.from_pretrained(tmp_path / "g" / "model").cfg.grounding_dim == 4
 
 
 def test_pretrain_continues_from_a_checkpoint_and_refuses_another_config(tmp_path):

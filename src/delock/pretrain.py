@@ -16,14 +16,15 @@ Writes <out>/model (config.json + model.safetensors + metadata.json), the traine
 metrics.jsonl and loss.png. The shipped checkpoint in
 delock/assets/generalist was produced by this command (see docs/model_card.md).
 
-Data parallel over processes (`torchrun --nproc-per-node 2 -m delock.cli pretrain …` or
-`accelerate launch`): every process generates the same demos, each trains on its share of every
-batch (delock.train), and the main process writes the outputs.
+Data parallel over local processes with `--processes N` (or under `torchrun` / `accelerate
+launch`): every process generates the same demos, each trains on its share of every batch
+(delock.train), and the main process writes the outputs.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import os
 import platform
 import re
 import time
@@ -67,8 +68,15 @@ class PretrainConfig:
     # each m × m block of the encoder's grid handed on as one token (None: the size's own, no merge):
     # with (16, 48), 2 lets the encoder see 8 × 8 while the prefix and the expert get 4 × 4 tokens
     token_merge: int | None = None
+    # data parallel over this many local processes (each `threads` torch threads, its share of
+    # every batch; torch's elastic launcher, as torchrun): 2 uses both cores of a 2-core machine
+    processes: int = 1
 
     def __post_init__(self) -> None:
+        if self.processes < 1:
+            raise ValueError(f"processes must be >= 1, got {self.processes}")
+        if self.batch_size % self.processes:
+            raise ValueError(f"batch_size {self.batch_size} does not split over {self.processes} processes")
         if self.grounding_weight < 0:
             raise ValueError(f"grounding_weight must be >= 0, got {self.grounding_weight}")
         if not 0.0 <= self.first_frame_share <= 1.0:
@@ -87,6 +95,16 @@ class PretrainConfig:
             raise ValueError(f"stem_channels must be positive, got {self.stem_channels}")
         if self.token_merge is not None and self.token_merge < 1:
             raise ValueError(f"token_merge must be >= 1, got {self.token_merge}")
+
+
+def launch(cfg: PretrainConfig) -> Path:
+    """`run(cfg)` in cfg.processes local processes (what `torchrun --standalone` does)."""
+    from torch.distributed.launcher.api import LaunchConfig, elastic_launch
+
+    config = LaunchConfig(min_nodes=1, max_nodes=1, nproc_per_node=cfg.processes, run_id=f"delock-pretrain-{os.getpid()}",
+                          rdzv_backend="c10d", rdzv_endpoint="localhost:0", max_restarts=0, start_method="spawn")
+    os.environ.setdefault("OMP_NUM_THREADS", str(cfg.threads))
+    return elastic_launch(config, run)(cfg)[0]
 
 
 def vocabulary(prompts) -> tuple[str, ...]:
@@ -132,6 +150,8 @@ def data_shapes(data) -> dict:
 
 
 def run(cfg: PretrainConfig) -> Path:
+    if cfg.processes > 1 and "WORLD_SIZE" not in os.environ:
+        return launch(cfg)
     from accelerate import PartialState
 
     from delock.suites import registry
