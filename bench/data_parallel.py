@@ -1,9 +1,11 @@
-"""Pre-training speed with one process against data parallel over two (`torchrun`), v5's model
+"""Pre-training speed with one process against data parallel over two (`delock pretrain --processes 2`), v5's model
 (`--stem-channels 16 48 --token-merge 2`), batch 32 in both (16 rows per process with two), one
 torch thread per process. Times the training loop only (metrics.jsonl's elapsed_s between the
 first and the last logged step), not the demo generation each process does first.
 
     python bench/data_parallel.py [--steps 400] [--episodes 600] [--out runs/bench-data-parallel]
+
+Two processes are launched as `delock pretrain --processes 2` does it.
 """
 
 from __future__ import annotations
@@ -33,14 +35,12 @@ def main() -> None:
     args = ap.parse_args()
     args_common = ["-m", "delock.cli", "pretrain", *V5, "--steps", str(args.steps), "--episodes", str(args.episodes),
                    "--warmup-steps", "10"]
-    launchers = {1: [sys.executable], 2: [sys.executable, "-m", "torch.distributed.run", "--standalone",
-                                          "--nproc-per-node", "2"]}
     times = {}
-    for n, launcher in launchers.items():
+    for n in (1, 2):
         out = args.out / f"processes-{n}"
         shutil.rmtree(out, ignore_errors=True)
-        subprocess.run([*launcher, *args_common, "--out", str(out)], check=True, stdout=subprocess.DEVNULL,
-                       stderr=subprocess.DEVNULL)
+        subprocess.run([sys.executable, *args_common, "--processes", str(n), "--out", str(out)], check=True,
+                       stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         times[n] = seconds_per_step(out)
         print(f"{n} process(es): {times[n] * 1e3:.1f} ms per step of 32 rows")
     print(f"two processes / one: {times[2] / times[1]:.2f} of the time per step")
