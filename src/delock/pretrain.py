@@ -201,8 +201,8 @@ def run(cfg: PretrainConfig) -> Path:
         "machine": machine(),
         "date": time.strftime("%Y-%m-%d"),
         "parameters": sum(p.numel() for p in model.parameters()),
+        "processes": PartialState().num_processes,
     }
-    meta["processes"] = PartialState().num_processes
     if PartialState().is_main_process:  # under accelerate launch / torchrun every process gets here
         model.eval().save_pretrained(out / "model", metadata=meta)
         plot_loss_curve(out)
