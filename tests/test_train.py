@@ -103,8 +103,15 @@ def test_shard_batch_splits_rows_in_order_and_refuses_uneven_shares():
     assert shard_batch(data, 0, 1) is data
     with pytest.raises(ValueError, match="equal share"):
         shard_batch(data, 0, 4)
-    with pytest.raises(ValueError, match="equal share"):
+    with pytest.raises(ValueError, match="not one of 2"):
         shard_batch(data, 2, 2)
+    # a backend's own batch (LeRobot's is a dict): per-row entries sliced, scalars handed on
+    raw = {"action": torch.arange(12.0).view(6, 2), "task": [f"t{i}" for i in range(6)], "done": False,
+           "reward": torch.tensor(0.0)}
+    second = shard_batch(raw, 1, 2)
+    assert torch.equal(second["action"], raw["action"][3:]) and second["task"] == ["t3", "t4", "t5"]
+    assert second["done"] is False and second["reward"] is raw["reward"]
+    assert shard_batch(raw, 0, 1) is raw
 
 
 def test_two_processes_train_what_one_process_trains(tmp_path):

@@ -35,14 +35,31 @@ def train_batch_from_numpy(batch: Mapping[str, Any]) -> TrainBatch:
     )
 
 
-def shard_batch(batch: TrainBatch, rank: int, world: int) -> TrainBatch:
-    """Process `rank`'s contiguous share of a batch split over `world` processes (data parallel)."""
-    rows = len(batch.prompts)
-    if not 0 <= rank < world or rows % world:
-        raise ValueError(f"cannot give process {rank} of {world} an equal share of a batch of {rows} rows")
+def _length(value: Any) -> int | None:
+    """Rows of a batched entry (a tensor with a batch dimension, a list or tuple), else None."""
+    if isinstance(value, torch.Tensor):
+        return int(value.shape[0]) if value.dim() > 0 else None
+    return len(value) if isinstance(value, (list, tuple)) else None
+
+
+def shard_batch(batch: TrainBatch | Mapping[str, Any], rank: int, world: int) -> TrainBatch | dict[str, Any]:
+    """Process `rank`'s contiguous share of a batch split over `world` processes (data parallel).
+
+    A TrainBatch, or a backend's own batch as a mapping (LeRobot's): its entries of one row each
+    are sliced, anything else (a scalar flag) is handed on as it is."""
+    if not 0 <= rank < world:
+        raise ValueError(f"process {rank} is not one of {world}")
     if world == 1:
         return batch
+    if isinstance(batch, TrainBatch):
+        rows = len(batch.prompts)
+    else:
+        rows = max((n for n in map(_length, batch.values()) if n is not None), default=0)
+    if rows == 0 or rows % world:
+        raise ValueError(f"cannot give process {rank} of {world} an equal share of a batch of {rows} rows")
     part = slice(rank * rows // world, (rank + 1) * rows // world)
+    if not isinstance(batch, TrainBatch):
+        return {k: v[part] if _length(v) == rows else v for k, v in batch.items()}
     obs = batch.obs
     return TrainBatch(
         obs=Observation(images={c: v[part] for c, v in obs.images.items()}, state=obs.state[part],
