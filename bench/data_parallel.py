@@ -1,7 +1,8 @@
 """Pre-training speed with one process against data parallel over two (`delock pretrain
 --processes 2`), v5's model (`--stem-channels 16 48 --token-merge 2`), batch 32 in both (16 rows
-per process with two), one torch thread per process. Times the training loop only (metrics.jsonl's elapsed_s between the
-first and the last logged step), not the demo generation each process does first.
+per process with two), one torch thread per process. Times the training loop only
+(metrics.jsonl's elapsed_s between the first and the last logged step), not the demo generation
+each process does first.
 
     python bench/data_parallel.py [--steps 400] [--episodes 600] [--out runs/bench-data-parallel]
 """

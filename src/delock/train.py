@@ -6,9 +6,9 @@ Runs under `accelerate launch` / `torchrun` (DDP; the model is called through it
 sees it): every process draws the same global batch of `batch_size` rows and trains on its own
 contiguous share of them (`shard_batch`), so a 2-process run sees the samples a 1-process run
 sees, in half the compute per process. Each step's batch and flow noise are derived from (seed,
-step, process) alone, so a run that is killed and resumed from its last checkpoint reproduces
-the uninterrupted loss curve (resumed with as many processes). The main process alone writes metrics.jsonl (losses averaged over
-the processes) and checkpoints.
+step, process) alone, so a run that is killed and resumed from its last checkpoint (with as
+many processes) reproduces the uninterrupted loss curve. The main process alone writes
+metrics.jsonl (losses averaged over the processes) and checkpoints.
 
 Run directory layout:
     metrics.jsonl        one JSON object per logged step (loss, anchor penalty, vision drift, lr)
@@ -83,9 +83,9 @@ def flow_bc_loss(model: nn.Module, batch: TrainBatch, generator: torch.Generator
 
 
 def adamw(groups: list[dict], lr: float) -> torch.optim.AdamW:
-    """AdamW with the fused kernel where torch has one (CPU, CUDA). torch's default on a CPU is
-    the per-tensor loop, ~10 ms a step for the tiny model's 129 tensors, against ~1 ms fused
-    (bench/train_step.py): about a tenth of a pre-training step."""
+    """AdamW with the fused kernel where torch has one (CPU, CUDA). torch's default on a CPU is a
+    loop over the tensors: with it a tiny-model pre-training step takes ~5% longer
+    (bench/train_step.py)."""
     params = [p for g in groups for p in g["params"]]
     return torch.optim.AdamW(groups, lr=lr, fused=all(p.device.type in ("cpu", "cuda") for p in params))
 
