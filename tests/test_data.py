@@ -172,3 +172,19 @@ def test_first_frame_share_draws_episode_starts(t2):
     assert plain["frame_index"].any()
     with pytest.raises(ValueError, match="first_frame_share"):
         t2.sample_batch(rng, 8, first_frame_share=1.5)
+
+
+def test_grip_frames_are_the_frames_before_each_gripper_toggle(t2):
+    frames = t2.grip_frames(lead=2)
+    grip = t2.actions_delta[:, -1] > 0
+    for e in range(t2.num_episodes):  # T2 is pick and place: the expert closes once and opens once
+        s, n = t2.episode_start[e], t2.episode_length[e]
+        toggles = np.flatnonzero(np.diff(grip[s:s + n])) + 1
+        assert len(toggles) == 2
+        want = {int(s + t - k) for t in toggles for k in range(3) if t - k >= 0}
+        assert set(frames[(frames >= s) & (frames < s + n)].tolist()) == want
+    batch = t2.sample_batch(np.random.default_rng(0), 8, first_frame_share=0.25, grip_frame_share=0.5)
+    rows = t2.episode_start[batch["episode_index"][2:6]] + batch["frame_index"][2:6]
+    assert np.isin(rows, frames).all()
+    with pytest.raises(ValueError, match="grip_frame_share"):
+        t2.sample_batch(np.random.default_rng(0), 8, first_frame_share=0.5, grip_frame_share=0.6)

@@ -95,12 +95,13 @@ def test_pretrain_on_tabletop_trains_the_grounding_head(tmp_path):
     from delock.cli import main
 
     main(["pretrain", "--episodes", "4", "--steps", "4", "--batch-size", "4", "--warmup-steps", "1",
-          "--size", "debug", "--out", str(tmp_path / "g")])
+          "--size", "debug", "--grip-frame-share", "0.25", "--out", str(tmp_path / "g")])
     model = TinyVLA.from_pretrained(tmp_path / "g" / "model")
     assert model.cfg.grounding_dim == 4 and hasattr(model.prefix, "grounding_head")
     rows = [json.loads(line) for line in (tmp_path / "g" / "metrics.jsonl").read_text().splitlines()]
     assert rows and all(r["grounding_loss"] >= 0 and r["flow_loss"] > 0 for r in rows)
-    assert json.loads((tmp_path / "g" / "model" / "metadata.json").read_text())["pretrain"]["grounding_weight"] == 5.0
+    recipe = json.loads((tmp_path / "g" / "model" / "metadata.json").read_text())["pretrain"]
+    assert recipe["grounding_weight"] == 5.0 and recipe["grip_frame_share"] == 0.25
     main(["pretrain", "--episodes", "4", "--steps", "2", "--batch-size", "4", "--warmup-steps", "1",
           "--size", "debug", "--grounding-weight", "0", "--out", str(tmp_path / "plain")])
     assert TinyVLA.from_pretrained(tmp_path / "plain" / "model").cfg.grounding_dim == 0
@@ -110,6 +111,8 @@ def test_pretrain_on_tabletop_trains_the_grounding_head(tmp_path):
         PretrainConfig(grounding_weight=-1.0)
     with pytest.raises(ValueError, match="first_frame_share"):
         PretrainConfig(first_frame_share=1.5)
+    with pytest.raises(ValueError, match="grip_frame_share"):
+        PretrainConfig(first_frame_share=0.5, grip_frame_share=0.6)
     with pytest.raises(ValueError, match="instructions_per_scene"):
         PretrainConfig(instructions_per_scene=5)
     with pytest.raises(ValueError, match="tabletop suite only"):

@@ -83,6 +83,7 @@ class DatasetBatches:
     horizon: int = 10
     weights: Sequence[float] | None = None
     first_frame_share: float = 0.0  # share of each dataset's rows at episode starts (DemoDataset.sample_batch)
+    grip_frame_share: float = 0.0   # share at the frames before a gripper toggle (DemoDataset.grip_frames)
 
     def __post_init__(self) -> None:
         if not self.datasets:
@@ -100,7 +101,8 @@ class DatasetBatches:
     def batch(self, step: int, batch_size: int, seed: int) -> TrainBatch:
         rng = np.random.default_rng([seed, step])
         parts = [ds.sample_batch(rng, n, horizon=self.horizon, action_repr=self.action_repr,
-                                 first_frame_share=self.first_frame_share)
+                                 first_frame_share=self.first_frame_share,
+                                 grip_frame_share=self.grip_frame_share)
                  for ds, n in zip(self.datasets, self._counts(batch_size)) if n > 0]
         return train_batch_from_numpy(parts[0] if len(parts) == 1 else _concat(parts))
 

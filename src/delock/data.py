@@ -105,10 +105,13 @@ class DemoDataset:
 
     # -- sampling ----------------------------------------------------------------------------------
     def sample_batch(self, rng: np.random.Generator, batch_size: int, horizon: int = 10,
-                     action_repr: str = "delta", first_frame_share: float = 0.0) -> dict:
+                     action_repr: str = "delta", first_frame_share: float = 0.0,
+                     grip_frame_share: float = 0.0) -> dict:
         """A batch of (observation, prompt, action chunk) at uniformly random frames; a share
         `first_frame_share` of the rows at episodes' first frames instead (the decision frames:
-        before the arm moves, only the words say which object to go for).
+        before the arm moves, only the words say which object to go for), and a share
+        `grip_frame_share` at `grip_frames()` (where the expert is about to close or open: the
+        frames whose chunk decides how precisely it grasps, stacks or releases).
 
         Chunks running past their episode's end are padded with its final "hold still" action
         (delta: zero motion with the final grip; absolute: the last waypoint, LIBERO's rotation
@@ -117,13 +120,21 @@ class DemoDataset:
         """
         if batch_size < 1 or horizon < 1:
             raise ValueError(f"batch_size and horizon must be positive, got {batch_size}, {horizon}")
-        if not 0.0 <= first_frame_share <= 1.0:
-            raise ValueError(f"first_frame_share must be in [0, 1], got {first_frame_share}")
+        if not (0.0 <= first_frame_share <= 1.0 and 0.0 <= grip_frame_share <= 1.0
+                and first_frame_share + grip_frame_share <= 1.0):
+            raise ValueError("first_frame_share and grip_frame_share must be in [0, 1] with a sum <= 1, got "
+                             f"{first_frame_share} and {grip_frame_share}")
         acts = self.actions(action_repr)
         f = rng.integers(0, self.num_frames, size=batch_size)
         n_first = int(round(first_frame_share * batch_size))
         if n_first:
             f[:n_first] = self.episode_start[rng.integers(0, self.num_episodes, size=n_first)]
+        n_grip = int(round(grip_frame_share * batch_size))
+        if n_grip:
+            grip = self.grip_frames()
+            if not grip.size:
+                raise ValueError("grip_frame_share > 0, but no episode of this dataset toggles the gripper")
+            f[n_first:n_first + n_grip] = grip[rng.integers(0, grip.size, size=n_grip)]
         ep = self.episode_index[f].astype(np.int64)
         last = self.episode_start[ep] + self.episode_length[ep] - 1
         idx = f[:, None] + np.arange(horizon)[None, :]
@@ -146,6 +157,16 @@ class DemoDataset:
             "episode_index": ep,
             "frame_index": self.frame_index[f],
         }
+
+    def grip_frames(self, lead: int = 2) -> np.ndarray:
+        """Frames (sorted, unique) at which the recorded gripper command changes within an episode,
+        and the `lead` frames before each in the same episode."""
+        grip = self.actions_delta[:, -1] > 0  # the gripper channel is the same in both representations
+        same_ep = self.episode_index[1:] == self.episode_index[:-1]
+        change = np.flatnonzero(same_ep & (grip[1:] != grip[:-1])) + 1
+        frames = (change[:, None] - np.arange(lead + 1)[None, :]).ravel()
+        start = self.episode_start[self.episode_index[np.repeat(change, lead + 1)]]
+        return np.unique(frames[frames >= start])
 
     # -- persistence -------------------------------------------------------------------------------
     def _arrays(self) -> dict[str, np.ndarray]:

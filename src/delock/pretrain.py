@@ -59,6 +59,7 @@ class PretrainConfig:
     sim_workers: int = 2           # simulator processes (LIBERO only)
     grounding_weight: float = 5.0  # weight of the grounding loss where the data has labels (0: flow loss only)
     first_frame_share: float = 0.25  # share of each batch at episodes' first frames (the decision frames)
+    grip_frame_share: float = 0.0    # share at the frames just before the expert closes or opens the gripper
     instructions_per_scene: int | None = None  # tabletop: each scene under this many instructions (None: 2; LIBERO 1)
     recovery_share: float = 0.0    # tabletop: share of episodes with one executed gripper slip and its recovery
     init: Path | None = None       # start from this checkpoint (same model config) instead of from scratch
@@ -81,6 +82,8 @@ class PretrainConfig:
             raise ValueError(f"grounding_weight must be >= 0, got {self.grounding_weight}")
         if not 0.0 <= self.first_frame_share <= 1.0:
             raise ValueError(f"first_frame_share must be in [0, 1], got {self.first_frame_share}")
+        if not 0.0 <= self.grip_frame_share <= 1.0 - self.first_frame_share:
+            raise ValueError(f"grip_frame_share must be in [0, 1 - first_frame_share], got {self.grip_frame_share}")
         if self.instructions_per_scene is None:  # resolved here, so the checkpoint's metadata records it
             object.__setattr__(self, "instructions_per_scene", 2 if self.suite == "tabletop" else 1)
         if not 1 <= self.instructions_per_scene <= 4:
@@ -187,7 +190,7 @@ def run(cfg: PretrainConfig) -> Path:
     out = Path(cfg.out)
     loss = {"loss_fn": grounded_flow_loss(cfg.grounding_weight)} if grounded else {}
     batches = DatasetBatches([data], action_repr=cfg.action_repr, horizon=model_cfg.horizon,
-                             first_frame_share=cfg.first_frame_share)
+                             first_frame_share=cfg.first_frame_share, grip_frame_share=cfg.grip_frame_share)
     train(model, batches, train_cfg, out, **loss)
     wall = time.time() - t0
     meta = {
