@@ -123,6 +123,8 @@ def test_pretrain_on_tabletop_trains_the_grounding_head(tmp_path):
         PretrainConfig(recovery_share=-0.1)
     with pytest.raises(ValueError, match="tabletop suite only"):
         PretrainConfig(suite="libero", recovery_share=0.5)
+    with pytest.raises(ValueError, match="tabletop suite only"):
+        PretrainConfig(suite="libero", grip_timing="settle")
     with pytest.raises(ValueError, match="stem_channels must be positive"):
         PretrainConfig(stem_channels=(16, 0))
     with pytest.raises(ValueError, match="processes must be >= 1"):
@@ -152,7 +154,7 @@ def test_pretrain_continues_from_a_checkpoint_and_refuses_another_config(tmp_pat
     args = ["pretrain", "--episodes", "4", "--steps", "3", "--batch-size", "4", "--warmup-steps", "1"]
     main([*args, "--size", "debug", "--out", str(tmp_path / "a")])
     start = TinyVLA.from_pretrained(tmp_path / "a" / "model")
-    main([*args, "--size", "debug", "--recovery-share", "1.0", "--init", str(tmp_path / "a" / "model"),
+    main([*args, "--size", "debug", "--recovery-share", "1.0", "--grip-timing", "settle", "--init", str(tmp_path / "a" / "model"),
           "--lr", "1e-9", "--out", str(tmp_path / "b")])
     cont = TinyVLA.from_pretrained(tmp_path / "b" / "model")
     for (name, p), q in zip(start.state_dict().items(), cont.state_dict().values()):
@@ -160,7 +162,7 @@ def test_pretrain_continues_from_a_checkpoint_and_refuses_another_config(tmp_pat
     scratch = TinyVLA(start.cfg).state_dict()
     assert any(not torch.allclose(scratch[k], v) for k, v in cont.state_dict().items())
     meta = json.loads((tmp_path / "b" / "model" / "metadata.json").read_text())["pretrain"]
-    assert meta["recovery_share"] == 1.0 and meta["init"].endswith("model")
+    assert meta["recovery_share"] == 1.0 and meta["grip_timing"] == "settle" and meta["init"].endswith("model")
     with pytest.raises(ValueError, match=r"model config differs.*width: 16 there, 64 here"):  # named fields
         main([*args, "--init", str(tmp_path / "a" / "model"), "--out", str(tmp_path / "c")])  # base size
     # the stem is an option: one stride-2 conv more than debug's one halves the token grid's side

@@ -37,8 +37,39 @@ def test_demos_differ_between_episodes_and_noise_draws():
 
     a, steps = path(list(range(40)), 0)
     b, _ = path(list(range(40)), 1)
-    assert not np.allclose(a, b)  # per-step jitter
+    n = min(len(a), len(b))  # the longest episode may differ by a step between noise draws
+    assert not np.allclose(a[:n], b[:n])  # per-step jitter
     assert len(set(steps.tolist())) > 5  # per-episode speed and path variation
+
+
+@pytest.mark.parametrize("source,condition", [("T3", "novel_green_on_blue"), ("T7", "novel_left"), ("T8", None), ("pretrain", None)])
+def test_settle_timing_succeeds_too(source, condition):
+    env = TabletopEnv(source, N, SuiteConfig(grip_timing="settle"))
+    env.reset(range(1000, 1000 + N), condition)
+    rng = np.random.default_rng(0)
+    while not env.done.all():
+        _, _, _, _, info = env.step(expert_actions(env, rng))
+    assert info["is_success"].mean() >= 0.98
+
+
+def test_settle_timing_grips_a_step_after_landing():
+    """"arrive" closes in the landing step (a move of up to a full step); "settle" one step later,
+    when the hand already sits on the object (a move of at most 0.2 max_step plus jitter)."""
+    def grasp_moves(timing):
+        ds = generate_demos("T4", 60, seed=0, config=SuiteConfig(grip_timing=timing))
+        moves, frames = [], 0
+        for e in ds.episodes:
+            a = ds.actions_delta[ds.episode_index == e["index"]]
+            moves.append(np.linalg.norm(a[np.flatnonzero(a[:, 2] > 0)[0], :2]))  # the closing frame
+            frames += len(a)
+        return np.array(moves), frames
+
+    arrive, n_arrive = grasp_moves("arrive")
+    settle, n_settle = grasp_moves("settle")
+    assert settle.max() < 0.35 and np.median(arrive) > 0.35
+    assert n_settle - n_arrive >= 60  # a step more per grasp (and per release)
+    with pytest.raises(ValueError, match="grip_timing"):
+        SuiteConfig(grip_timing="late")
 
 
 def _slip(env, armed=True, phase=0, reach=0.2):

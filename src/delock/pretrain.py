@@ -62,6 +62,7 @@ class PretrainConfig:
     grip_frame_share: float = 0.0    # share at the frames just before the expert closes or opens the gripper
     instructions_per_scene: int | None = None  # tabletop: each scene under this many instructions (None: 2; LIBERO 1)
     recovery_share: float = 0.0    # tabletop: share of episodes with one executed gripper slip and its recovery
+    grip_timing: Literal["arrive", "settle"] = "arrive"  # tabletop: the expert grips on landing, or a step later
     init: Path | None = None       # start from this checkpoint (same model config) instead of from scratch
     # the visual encoder's stride-2 conv channels (None: the size's own); each conv fewer doubles the
     # token grid's side: at 64 px, (16, 48) gives 8 × 8 image tokens per camera instead of 4 × 4
@@ -94,6 +95,8 @@ class PretrainConfig:
             raise ValueError(f"recovery_share must be in [0, 1], got {self.recovery_share}")
         if self.suite != "tabletop" and self.recovery_share > 0:
             raise ValueError("recovery_share applies to the tabletop suite only")
+        if self.suite != "tabletop" and self.grip_timing != "arrive":
+            raise ValueError("grip_timing applies to the tabletop suite only")
         if self.stem_channels is not None and any(c < 1 for c in self.stem_channels):
             raise ValueError(f"stem_channels must be positive, got {self.stem_channels}")
         if self.token_merge is not None and self.token_merge < 1:
@@ -163,7 +166,8 @@ def run(cfg: PretrainConfig) -> Path:
     torch.manual_seed(cfg.seed)
     t0 = time.time()
     extra = ({"workers": cfg.sim_workers} if cfg.suite == "libero"
-             else {"pretrain_instructions": cfg.instructions_per_scene, "pretrain_recovery": cfg.recovery_share})
+             else {"pretrain_instructions": cfg.instructions_per_scene, "pretrain_recovery": cfg.recovery_share,
+                   "grip_timing": cfg.grip_timing})
     suite_config = registry.suite_config(cfg.suite, image_size=cfg.image_size, action_repr=cfg.action_repr, **extra)
     print(f"generating {cfg.episodes} {cfg.suite} pre-training episodes (seed {cfg.data_seed}) ...")
     data = registry.generate_demos(cfg.suite, "pretrain", cfg.episodes, cfg.data_seed, suite_config)

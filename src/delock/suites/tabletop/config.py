@@ -6,6 +6,7 @@ from dataclasses import dataclass
 from typing import Literal
 
 ACTION_REPRS: tuple[str, ...] = ("delta", "absolute")
+GRIP_TIMINGS: tuple[str, ...] = ("arrive", "settle")
 
 
 @dataclass(frozen=True)
@@ -30,6 +31,8 @@ class SuiteConfig:
     pretrain_recovery: share of pre-training episodes with one gripper slip executed (not
         recorded): a grasp or a release too early or too late, then the expert's recovery
         (`expert.slip_grip`). Benchmark demos (post-training data) never slip.
+    grip_timing: when the scripted expert closes (opens) the gripper: "arrive" = in the step that
+        lands on the object (drop point); "settle" = one step later, with the hand already there.
     """
 
     image_size: int = 64
@@ -41,6 +44,7 @@ class SuiteConfig:
     pretrain_task_mix: float = 0.5
     pretrain_instructions: int = 1
     pretrain_recovery: float = 0.0
+    grip_timing: Literal["arrive", "settle"] = "arrive"
 
     def __post_init__(self) -> None:
         if not isinstance(self.image_size, int) or not 16 <= self.image_size <= 256:
@@ -61,3 +65,5 @@ class SuiteConfig:
             raise ValueError(f"pretrain_instructions must be an int in [1, 4], got {self.pretrain_instructions!r}")
         if not 0.0 <= self.pretrain_recovery <= 1.0:
             raise ValueError(f"pretrain_recovery must be in [0, 1], got {self.pretrain_recovery!r}")
+        if self.grip_timing not in GRIP_TIMINGS:
+            raise ValueError(f"grip_timing must be one of {GRIP_TIMINGS}, got {self.grip_timing!r}")

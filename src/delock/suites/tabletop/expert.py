@@ -10,7 +10,8 @@ Variation per episode (from the episode's seed, so a demo is reproducible): spee
 max_step), a curved approach (heading turned by up to 0.35 rad, a spiral that still converges),
 grasp and release points off-centre (within a third of the object's radius, 0.05 of the
 target), how far a door is opened (1.0-1.15 rad; open counts from 0.9). Per step: Gaussian
-jitter of 10% of max_step on every move.
+jitter of 10% of max_step on every move. `SuiteConfig.grip_timing` says when the gripper acts:
+in the step that lands on the object or drop point ("arrive") or in the step after ("settle").
 
 `slip_grip` perturbs what is *executed*, never what is recorded (DART-style recovery data): per
 armed episode one grasp or release too early (short of the object or target) or too late (held
@@ -29,6 +30,7 @@ from delock.suites.tabletop.env import NO_GOAL, OPEN, PLACE, STACK, TabletopEnv
 from delock.suites.tabletop.world import HANDLE_TOL, STACK_TOL
 
 _NOISE = 0.1
+_SETTLE = 0.2  # grip_timing "settle": on the waypoint = within this share of max_step (landing jitter: 3%)
 _STYLE: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
 
 
@@ -108,9 +110,11 @@ def expert_commands(env: TabletopEnv, rng: np.random.Generator, target: str = "p
     disp = np.clip(disp + jitter * ~pulling[:, None], -ms, ms)
     disp[release] = 0.0
 
-    # Gripper: closed while carrying or pulling; closes on arriving at an object or knob;
-    # opens on arriving at the drop point (move-then-grip: the step lands, then the gripper acts).
-    close = (carrying & ~arrive) | pulling | ((reaching | (door & ~pulling)) & arrive)
+    # Gripper: closed while carrying or pulling; closes at an object or knob, opens at the drop
+    # point. grip_timing "arrive": in the step that lands there (the step moves, then the gripper
+    # acts); "settle": in the step after, so that each toggle is seen from the hand on its waypoint.
+    at = arrive if env.config.grip_timing == "arrive" else dist <= _SETTLE * ms
+    close = (carrying & ~at) | pulling | ((reaching | (door & ~pulling)) & at)
     # A gripper closed on nothing must open before it can grasp.
     close &= ~release & ~(env.grip_closed & (env.held_obj < 0) & (env.held_door < 0))
     return disp, np.where(close, 1.0, -1.0)
