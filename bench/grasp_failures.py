@@ -11,6 +11,9 @@ nothing within twice the radius), never reached, dropped (grasped; the goal neve
     python bench/grasp_failures.py --tasks T4 --trace 5   # also each step of the first 5 failed trials
 
 A trace line reads `step:distance` to the goal's object, then `o` hand open, `C` closed, `H` holding it.
+Two more columns: trials whose hand ever closed on nothing (and how many of them still succeeded:
+recoveries), and where the first close landed, the distance from the goal object's centre
+(median / 90th percentile / largest over the trials that grasped the goal with that close).
 """
 
 from __future__ import annotations
@@ -45,8 +48,8 @@ def main() -> None:
     suite = suite_config("tabletop", image_size=model.cfg.image_size, action_repr=action_repr)
     modes = [m for m in FAILURE_MODES if m != "door"]
     print(f"checkpoint {args.checkpoint}, {args.trials} {args.split} trials per condition\n")
-    print("| task | condition | success | " + " | ".join(modes) + " |")
-    print("|---|---|---|" + "---|" * len(modes))
+    print("| task | condition | success | " + " | ".join(modes) + " | closed on nothing (recovered) | first close on the goal: median / p90 / max |")
+    print("|---|---|---|" + "---|" * (len(modes) + 2))
     for task in args.tasks:
         guidance = GuidanceConfig(scale=1.0, negative_prompts=(TASKS[task].train_prompt,))
         policy = model_policy(model, guidance, cfg.flow_steps, cfg.noise_seed)
@@ -55,8 +58,12 @@ def main() -> None:
             result = run_condition(policy, task, condition, suite, cfg, observer=watch)
             per_trial = watch.modes([t["success"] for t in result.per_trial])
             c = Counter(per_trial)
+            ok = np.array([m is None for m in per_trial])
+            nothing = watch.closed_on_nothing
+            hit = watch.first_close[watch.first_close_grasped]
+            landing = " / ".join(f"{q:.3f}" for q in np.quantile(hit, [0.5, 0.9, 1.0])) if hit.size else "—"
             print(f"| {task} | {condition.name} | {c[None]}/{args.trials} | " + " | ".join(str(c[m]) for m in modes)
-                  + " |", flush=True)
+                  + f" | {nothing.sum()} ({(nothing & ok).sum()}) | {landing} |", flush=True)
             failed = [i for i, m in enumerate(per_trial) if m is not None][: args.trace]
             for i in failed:
                 steps = [f"{t}:{d[i]:.2f}{'C' if closed[i] else 'o'}{'H' if held[i] else ''}"

@@ -172,9 +172,17 @@ def test_failure_modes_name_what_the_gripper_did():
         result = run_condition(_scripted(lambda: watch.env, **kw), task, cond, SuiteConfig(action_repr="absolute"),
                                EvalConfig(trials=trials, split="validation", execute_steps=1), observer=watch)
         assert len(watch.trace) == max(t["steps"] for t in result.per_trial)  # one entry per executed step
+        watches.append(watch)
         return watch.modes([t["success"] for t in result.per_trial])
 
+    watches = []
     assert modes("T4") == [None] * 12                                 # the expert succeeds
+    expert = watches[-1]  # lands within a third of the radius of the centre (its grasp points), grasps at once
+    radius = expert.env.obj_radius[expert.rows, expert.obj]
+    assert expert.first_close_grasped.all() and not expert.closed_on_nothing.any()
+    assert (expert.first_close <= radius / 3 + 0.02).all() and (expert.first_close > 0).any()
+    assert set(modes("T4", grip=1.0)) <= {"never reached", "closed short"}  # closed from the first step, on nothing
+    assert watches[-1].closed_on_nothing.all() and not watches[-1].first_close_grasped.any()
     assert set(modes("T4", grip=-1.0)) == {"passed over"}             # reaches every object, never closes
     assert set(modes("T4", grip=-1.0, still=True)) == {"never reached"}
     assert set(modes("T4", condition=1, target="trained")) == {"wrong object"}  # carrot asked, bread moved

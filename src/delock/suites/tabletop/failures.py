@@ -26,9 +26,14 @@ FAILURE_MODES: tuple[str, ...] = ("wrong object", "passed over", "closed short",
 
 class GraspWatch:
     """A rollout observer (`evaluate.RolloutObserver`) that records, per episode, what the gripper
-    did with the goal's object; `modes(successes)` names each failure. With `trace=True` it keeps,
-    per step of the last rollout, the end-effector's distance to that object (NaN once an episode ended), whether the
-    hand is closed and whether it holds the object, for reading single trials."""
+    did with the goal's object; `modes(successes)` names each failure. Per episode it also keeps
+    `first_close`, the end-effector's distance from the goal object's centre (where it was before
+    that step) when the hand first closed (NaN if it never did: how precisely grasps land),
+    `first_close_grasped`, whether that close grasped the goal's object, and `closed_on_nothing`,
+    whether the hand ever closed on nothing (a success with it is a recovery: the policy opened
+    and tried again). With `trace=True` it keeps, per step of the last rollout, the
+    end-effector's distance to that object (NaN once an episode ended), whether the hand is
+    closed and whether it holds the object, for reading single trials."""
 
     def __init__(self, trace: bool = False) -> None:
         self.env: TabletopEnv | None = None
@@ -42,10 +47,21 @@ class GraspWatch:
             self.first_held = np.full(n, -1)
             self.held_goal, self.open_within, self.closed_near = (np.zeros(n, dtype=bool) for _ in range(3))
             self.was_closed = env.grip_closed.copy()
+            self.first_close = np.full(n, np.nan)
+            self.closed_on_nothing, self.first_close_grasped = np.zeros(n, dtype=bool), np.zeros(n, dtype=bool)
+            self.obj_before = env.obj_pos[self.rows, self.obj].copy()
             if self.trace is not None:
                 self.trace.clear()
             return
         obj = self.obj
+        closes = live & env.grip_closed & ~self.was_closed
+        # before the step: a grasp in this step carries the object to the hand
+        d_before = np.linalg.norm(self.obj_before - env.ee, axis=-1)
+        first = closes & np.isnan(self.first_close)
+        self.first_close = np.where(first, d_before, self.first_close)
+        self.first_close_grasped |= first & (env.held_obj == obj)
+        self.closed_on_nothing |= closes & (env.held_obj < 0)
+        self.obj_before = env.obj_pos[self.rows, obj].copy()
         d = np.linalg.norm(env.obj_pos[self.rows, obj] - env.ee, axis=-1)
         radius = env.obj_radius[self.rows, obj]
         self.open_within |= live & ~env.grip_closed & (d <= radius) & (env.held_obj != obj)
