@@ -2,7 +2,7 @@
 
 import pytest
 
-from delock.report import NothingToPlot, collect, markdown_table, per_seed_table, plot_success_bars
+from delock.report import NothingToPlot, collect, markdown_table, per_seed_table, plot_success_bars, summary_table
 
 
 def _job(recipe, seed, task, novel, trained, trials=20):
@@ -23,6 +23,19 @@ def test_per_seed_table_sums_novel_prompts_of_the_run_tasks_per_seed():
     assert "| delock | 19/40 | 15/20 |" in table  # T5 only ran on seed 0
     assert "pretrained" not in table
     assert "| delock | 12/20 | 15/20 |" in per_seed_table(jobs, tasks=("T6",))
+
+
+def test_summary_sums_concept_spatial_ood_trained_and_lock_in_over_the_run_tasks():
+    jobs = [_job("sft", 0, "T6", 1, 19), _job("sft", 0, "T2", 5, 18), _job("sft", 1, "T6", 3, 20),
+            _job("sft", 1, "T2", 6, 17), _job("delock", 0, "T6", 12, 17), _job("delock", 0, "T8", 9, 20)]
+    jobs[0]["conditions"][1]["locked_in"] = 15
+    jobs[0]["conditions"].append({"task": "T6", "condition": "ood_location", "successes": 4, "trials": 20,
+                                  "locked_in": 0})
+    table = summary_table(jobs, tasks=("T2", "T6"))  # T8 is not a task of this run
+    assert "| recipe | novel | concept | spatial | OOD | trained | lock-in |" in table
+    # seed 0: novel 1 + 5, concept (T2) 5, spatial (T6) 1, OOD 4, trained 37, lock-in 15; seed 1: 9, 6, 3, –, 37, 0
+    assert "| sft | 7.5/40 (6–9) | 5.5/20 (5–6) | 2.0/20 (1–3) | 4/20 | 37.0/40 (37–37) | 7.5/40 (0–15) |" in table
+    assert "| delock | 12/20 | – | 12/20 | – | 17/20 | 0/20 |" in table
 
 
 def test_cells_of_several_seeds_are_mean_and_range():

@@ -101,6 +101,51 @@ def per_seed_table(jobs: list[dict], tasks) -> str:
     return "\n".join(lines)
 
 
+SUMMARY_COLUMNS = ("novel", "concept", "spatial", "OOD", "trained", "lock-in")
+
+
+def _summary_groups(task: str, condition: str) -> tuple[str, ...]:
+    """The summary columns a (task, condition) counts in: a novel prompt is spatial when its task
+    names targets by side or height (a `spatial_camera`), else a concept prompt."""
+    from delock.suites.spec import TASKS
+
+    if condition.startswith("novel_"):
+        spatial = bool(TASKS[task].spatial_camera) if task in TASKS else False
+        return ("novel", "spatial" if spatial else "concept")
+    return {"ood_location": ("OOD",), "in_distribution": ("trained",)}.get(condition, ())
+
+
+def summary_table(jobs: list[dict], tasks) -> str:
+    """Per recipe, successes summed over the run's tasks: novel prompts (split into concept and
+    spatial ones), OOD locations, trained prompts, and the novel-prompt trials that did the
+    trained behaviour (lock-in). Several seeds: the mean of the per-seed sums and their range."""
+    totals: dict = defaultdict(lambda: defaultdict(lambda: [0, 0]))
+    for job in jobs:
+        for c in job["conditions"]:
+            if c["task"] not in tasks:
+                continue
+            cell = totals[(job["job"]["recipe"], job["job"]["seed"])]
+            for g in _summary_groups(c["task"], c["condition"]):
+                cell[g][0] += c["successes"]
+                cell[g][1] += c["trials"]
+            if c["condition"].startswith("novel_"):
+                cell["lock-in"][0] += c.get("locked_in", 0)
+                cell["lock-in"][1] += c["trials"]
+
+    def value(recipe: str, col: str) -> str:
+        per_seed = [t[col] for (r, _), t in sorted(totals.items()) if r == recipe and col in t]
+        if not per_seed:
+            return "–"
+        ks, n = [k for k, _ in per_seed], per_seed[0][1]
+        return f"{ks[0]}/{n}" if len(ks) == 1 else f"{statistics.mean(ks):.1f}/{n} ({min(ks)}–{max(ks)})"
+
+    recipes = [r for r in RECIPE_ORDER if any(k[0] == r for k in totals)]
+    lines = ["| recipe | " + " | ".join(SUMMARY_COLUMNS) + " |", "|" + "---|" * (len(SUMMARY_COLUMNS) + 1)]
+    for r in recipes:
+        lines.append(f"| {r} | " + " | ".join(value(r, col) for col in SUMMARY_COLUMNS) + " |")
+    return "\n".join(lines)
+
+
 def write_report(out: Path, cfg, wall_seconds: float | None = None) -> str:
     out = Path(out)
     jobs = load_jobs(out)
@@ -123,6 +168,9 @@ def write_report(out: Path, cfg, wall_seconds: float | None = None) -> str:
              markdown_table(cells, "table3"),
              "\n## Lock-in: novel-prompt trials that did the trained behaviour instead\n",
              lockin_table(cells),
+             "\n## Summary: successes summed over the run's tasks (concept: colour, food, order, label;"
+             " spatial: side, height)\n",
+             summary_table(jobs, cfg.tasks),
              *(["\n## Novel-prompt successes per training seed (summed over the run's tasks)\n",
                 per_seed_table(jobs, cfg.tasks)] if cfg.seeds > 1 else []),
              "\n## Hyperparameters chosen on validation seeds\n",
