@@ -76,6 +76,11 @@ def test_reproduce_writes_complete_tables(generalist, tmp_path):
     assert (out / "jobs" / "T6-sft-s0.json").stat().st_mtime_ns == before
     # the resumed run reports the finished jobs' own time, not only its own (near-zero) wall time
     assert f"job time {job_minutes:.1f} min" in (out / "tables.md").read_text()
+    assert "| delock |" in tables.split("## Summary")[1]  # the per-recipe sums
+    # a report-only invocation rewrites the tables without a wall time of its own
+    reproduce(dataclasses.replace(cfg, report_only=True))
+    rewritten = (out / "tables.md").read_text()
+    assert "this invocation" not in rewritten and f"job time {job_minutes:.1f} min" in rewritten
 
 
 def test_generalist_row_covers_a_widened_run(generalist, tmp_path):

@@ -336,7 +336,8 @@ def run(cfg: ReproduceConfig) -> Path:
         print(f"λ chosen on validation seeds: {cfg.lam:g}")
     if not cfg.report_only:
         _run_jobs(jobs_for(cfg), cfg, out, "reproduce")
-    tables = write_report(out, cfg, wall_seconds=time.time() - t0)
+    # a report-only invocation ran no jobs: its wall time is not the run's, so the header leaves it out
+    tables = write_report(out, cfg, wall_seconds=None if cfg.report_only else time.time() - t0)
     if cfg.analysis:
         from delock.analysis.results import write_analysis
 
