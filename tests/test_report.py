@@ -2,7 +2,8 @@
 
 import pytest
 
-from delock.report import NothingToPlot, collect, markdown_table, per_seed_table, plot_success_bars, summary_table
+from delock.report import (NothingToPlot, collect, lockin_table, markdown_table, per_seed_table, plot_success_bars,
+                           summary_table)
 
 
 def _job(recipe, seed, task, novel, trained, trials=20):
@@ -36,6 +37,13 @@ def test_summary_sums_concept_spatial_ood_trained_and_lock_in_over_the_run_tasks
     # seed 0: novel 1 + 5, concept (T2) 5, spatial (T6) 1, OOD 4, trained 37, lock-in 15; seed 1: 9, 6, 3, –, 37, 0
     assert "| sft | 7.5/40 (6–9) | 5.5/20 (5–6) | 2.0/20 (1–3) | 4/20 | 37.0/40 (37–37) | 7.5/40 (0–15) |" in table
     assert "| delock | 12/20 | – | 12/20 | – | 17/20 | 0/20 |" in table
+
+
+def test_lock_in_table_of_a_run_without_novel_prompts_says_so():
+    jobs = [_job("sft", 0, "T6", 1, 19)]
+    assert "| sft | 0/20 |" in lockin_table(collect(jobs))
+    jobs[0]["conditions"] = [c for c in jobs[0]["conditions"] if c["condition"] == "in_distribution"]
+    assert lockin_table(collect(jobs)) == "(no novel prompts in this run)"
 
 
 def test_cells_of_several_seeds_are_mean_and_range():

@@ -78,6 +78,8 @@ def lockin_table(cells: dict) -> str:
         return f"{statistics.mean(ks):.1f}/{results[0]['trials']}" if len(ks) > 1 else f"{ks[0]}/{results[0]['trials']}"
 
     cols = [(t, c) for t, c in _columns(cells, "table2") if c.startswith("novel_")]
+    if not cols:  # e.g. a T1-only run: OOD locations, no novel prompt
+        return "(no novel prompts in this run)"
     sub = {k: v for k, v in cells.items() if (k[1], k[2]) in cols}
     return markdown_table(sub, "table2", value=locked)
 
