@@ -12,13 +12,19 @@ N = 300
 CASES = [(tid, c.name) for tid, t in TASKS.items() for c in t.conditions()] + [("pretrain", None)]
 
 
-@pytest.mark.parametrize("source,condition", CASES)
-def test_expert_succeeds_on_every_prompt(source, condition):
-    env = TabletopEnv(source, N)
+def _expert_rollout(source, condition, config=None):
+    """The final info of the expert's episodes on N seeds."""
+    env = TabletopEnv(source, N, config)
     env.reset(range(1000, 1000 + N), condition)
     rng = np.random.default_rng(0)
     while not env.done.all():
         _, _, _, _, info = env.step(expert_actions(env, rng))
+    return info
+
+
+@pytest.mark.parametrize("source,condition", CASES)
+def test_expert_succeeds_on_every_prompt(source, condition):
+    info = _expert_rollout(source, condition)
     rate = info["is_success"].mean()
     assert rate >= 0.98, f"{source} {condition}: {rate:.3f}"
     assert info["elapsed_steps"].max() <= SuiteConfig().max_steps
@@ -44,12 +50,7 @@ def test_demos_differ_between_episodes_and_noise_draws():
 
 @pytest.mark.parametrize("source,condition", [("T3", "novel_green_on_blue"), ("T7", "novel_left"), ("T8", None), ("pretrain", None)])
 def test_settle_timing_succeeds_too(source, condition):
-    env = TabletopEnv(source, N, SuiteConfig(grip_timing="settle"))
-    env.reset(range(1000, 1000 + N), condition)
-    rng = np.random.default_rng(0)
-    while not env.done.all():
-        _, _, _, _, info = env.step(expert_actions(env, rng))
-    assert info["is_success"].mean() >= 0.98
+    assert _expert_rollout(source, condition, SuiteConfig(grip_timing="settle"))["is_success"].mean() >= 0.98
 
 
 def test_settle_timing_grips_a_step_after_landing():

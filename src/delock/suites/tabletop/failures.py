@@ -65,7 +65,7 @@ class GraspWatch:
         d = np.linalg.norm(env.obj_pos[self.rows, obj] - env.ee, axis=-1)
         radius = env.obj_radius[self.rows, obj]
         self.open_within |= live & ~env.grip_closed & (d <= radius) & (env.held_obj != obj)
-        self.closed_near |= live & env.grip_closed & ~self.was_closed & (env.held_obj < 0) & (d <= 2 * radius)
+        self.closed_near |= closes & (env.held_obj < 0) & (d <= 2 * radius)
         self.first_held = np.where(live & (self.first_held < 0) & (env.held_obj >= 0), env.held_obj, self.first_held)
         self.held_goal |= live & (env.held_obj == obj)
         self.was_closed = env.grip_closed.copy()
