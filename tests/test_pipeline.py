@@ -132,6 +132,8 @@ def test_pretrain_on_tabletop_trains_the_grounding_head(tmp_path):
         PretrainConfig(suite="libero", grip_timing="settle")
     with pytest.raises(ValueError, match="stem_channels must be positive"):
         PretrainConfig(stem_channels=(16, 0))
+    with pytest.raises(ValueError, match="expert_width must be >= 1"):
+        PretrainConfig(expert_width=0)
     with pytest.raises(ValueError, match="processes must be >= 1"):
         PretrainConfig(processes=0)
     with pytest.raises(ValueError, match="does not split over 3 processes"):
@@ -153,7 +155,8 @@ def test_pretrain_on_two_processes_writes_one_model_and_one_log(tmp_path):
 
 def test_pretrain_continues_from_a_checkpoint_and_refuses_another_config(tmp_path):
     """`--init` starts from the given weights (at lr 1e-9 they come out as they went in, unlike a
-    scratch model's); a checkpoint of another size cannot be continued; `--stem-channels` sets the stem."""
+    scratch model's); a checkpoint of another size cannot be continued; `--stem-channels` sets the stem,
+    `--expert-width` the action expert's width."""
     from delock.cli import main
 
     args = ["pretrain", "--episodes", "4", "--steps", "3", "--batch-size", "4", "--warmup-steps", "1"]
@@ -174,3 +177,10 @@ def test_pretrain_continues_from_a_checkpoint_and_refuses_another_config(tmp_pat
     main([*args, "--size", "debug", "--stem-channels", "8", "8", "--out", str(tmp_path / "d")])
     coarse = TinyVLA.from_pretrained(tmp_path / "d" / "model")
     assert coarse.cfg.stem_channels == (8, 8) and coarse.cfg.grid == start.cfg.grid // 2 == coarse.cfg.image_size // 8
+    main([*args, "--size", "debug", "--expert-width", "32", "--out", str(tmp_path / "e")])
+    wide = TinyVLA.from_pretrained(tmp_path / "e" / "model")
+    assert wide.cfg.expert_width == 32 != start.cfg.expert_width and wide.cfg.width == start.cfg.width
+    assert sum(p.numel() for p in wide.expert.parameters()) > sum(p.numel() for p in start.expert.parameters())
+    with pytest.raises(ValueError, match=r"expert_width: 16 there, 32 here"):  # a wider expert is another model
+        main([*args, "--size", "debug", "--expert-width", "32", "--init", str(tmp_path / "a" / "model"),
+              "--out", str(tmp_path / "f")])

@@ -70,6 +70,9 @@ class PretrainConfig:
     # each m × m block of the encoder's grid handed on as one token (None: the size's own, no merge):
     # with (16, 48), 2 lets the encoder see 8 × 8 while the prefix and the expert get 4 × 4 tokens
     token_merge: int | None = None
+    # the action expert's width (None: the size's own, 64 at base; a multiple of the heads); the
+    # expert is the part that turns the prefix's "where" into waypoints, and a cheap one to widen
+    expert_width: int | None = None
     # data parallel over this many local processes (each `threads` torch threads, its share of
     # every batch; torch's elastic launcher, as torchrun): 2 uses both cores of a 2-core machine
     processes: int = 1
@@ -101,6 +104,8 @@ class PretrainConfig:
             raise ValueError(f"stem_channels must be positive, got {self.stem_channels}")
         if self.token_merge is not None and self.token_merge < 1:
             raise ValueError(f"token_merge must be >= 1, got {self.token_merge}")
+        if self.expert_width is not None and self.expert_width < 1:
+            raise ValueError(f"expert_width must be >= 1, got {self.expert_width}")
 
 
 def launch(cfg: PretrainConfig) -> Path:
@@ -177,8 +182,9 @@ def run(cfg: PretrainConfig) -> Path:
     grounded = cfg.grounding_weight > 0 and data.grounding is not None
     if cfg.grounding_weight > 0 and not grounded:
         print(f"  the {cfg.suite} demos carry no grounding labels: training on the flow loss alone")
-    vision = {k: v for k, v in (("stem_channels", cfg.stem_channels), ("token_merge", cfg.token_merge)) if v is not None}
-    model_cfg = TinyVLAConfig.preset(cfg.size, words=words, **data_shapes(data), **vision,
+    sizes = {k: v for k, v in (("stem_channels", cfg.stem_channels), ("token_merge", cfg.token_merge),
+                               ("expert_width", cfg.expert_width)) if v is not None}
+    model_cfg = TinyVLAConfig.preset(cfg.size, words=words, **data_shapes(data), **sizes,
                                      grounding_dim=data.grounding.shape[1] if grounded else 0)
     if cfg.init is None:
         model = TinyVLA(model_cfg)
@@ -188,7 +194,7 @@ def run(cfg: PretrainConfig) -> Path:
             differ = [f"{f.name}: {getattr(model.cfg, f.name)!r} there, {getattr(model_cfg, f.name)!r} here"
                       for f in dataclasses.fields(model_cfg) if getattr(model.cfg, f.name) != getattr(model_cfg, f.name)]
             raise ValueError(f"--init {cfg.init}: its model config differs from the one these data, --size and "
-                             f"--stem-channels/--token-merge give, so it cannot be continued on them ({'; '.join(differ)})")
+                             f"--stem-channels/--token-merge/--expert-width give, so it cannot be continued on them ({'; '.join(differ)})")
     train_cfg = TrainConfig(steps=cfg.steps, batch_size=cfg.batch_size, lr=cfg.lr, warmup_steps=cfg.warmup_steps,
                             seed=cfg.seed, log_every=50, checkpoint_every=1000, schedule="cosine")
     out = Path(cfg.out)
