@@ -167,6 +167,24 @@ def test_cpg_over_the_wire_matches_in_process_sampling(server, model):
                                    rtol=0, atol=1e-6)
 
 
+def test_noise_scale_over_the_wire_scales_the_seeded_noise(server, model):
+    """`noise_scale` (a delock key) starts the flow from that multiple of the seed's noise; 0 is the
+    noise's mean, so the seed no longer matters."""
+    cams = model.cfg.cameras
+    with connect(server.url, compression=None, max_size=None) as ws:
+        ws.recv(timeout=30)
+        req = tabletop_request(model, prompt=TRAINED, seed=5)  # τ⁺ = τ⁻: plain sampling
+        obs = Observation(images={c: torch.from_numpy(req[f"observation/images/{c}"][None].copy()) for c in cams},
+                          state=torch.from_numpy(req["observation/state"][None].copy()))
+        noise = torch.randn(1, model.horizon, model.action_dim, generator=torch.Generator().manual_seed(5))
+        half = sample_chunk(model, obs, [TRAINED], noise=0.5 * noise).numpy()[0]
+        np.testing.assert_allclose(ask(ws, {**req, "noise_scale": 0.5})["actions"], half, rtol=0, atol=1e-6)
+        zero = [ask(ws, {**req, "seed": s, "noise_scale": 0})["actions"] for s in (5, 6)]
+        np.testing.assert_allclose(zero[0], zero[1], rtol=0, atol=1e-6)
+        assert not np.allclose(zero[0], half, atol=1e-4)
+        assert ask(ws, {**req, "noise_scale": -1.0}).startswith("bad request: 'noise_scale': expected a finite number >= 0")
+
+
 def test_bad_requests_get_a_text_reply_and_the_connection_stays_usable(server, model):
     with connect(server.url, compression=None, max_size=None) as ws:
         ws.recv(timeout=30)
@@ -295,6 +313,7 @@ def bad_frames(good: dict, droid: dict, rng: random.Random) -> list:
     options = [("guidance_scale", v) for v in ("2", -1.0, float("nan"), float("inf"), None, [2.0], True)]
     options += [("negative_prompt", v) for v in ("", 3, [], [""], ["a"] * 9, None, "x" * 5000)]
     options += [("seed", v) for v in (-1, 2**63, "7", 1.5, None, [1])]
+    options += [("noise_scale", v) for v in (-0.5, float("nan"), float("inf"), "1", None, True, [1.0])]
     options += [("prompt", v) for v in ("", " ", 7, None, ["a", 3], [], ["a"] * 65, "w" * 1001, "qqqqqqqqqqqqqqq " * 4)]
     frames += [packb({**good, k: v}) for k, v in options]
     frames += [msgpack.packb({1: 2}), msgpack.packb({b"bytes-key": 1}), msgpack.packb({"prompt": "x", "observation/state": 3})]

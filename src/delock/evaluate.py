@@ -25,6 +25,9 @@ from delock.policy import FlowVLA, sample_chunk
 
 SPLIT_OFFSETS = {"validation": 500_000, "test": 900_000}
 DEFAULT_SCALES = (1.0, 1.25, 1.5, 2.0, 3.0)
+# The embedded suite samples from the noise's mean: chosen on its validation seeds (the generalist
+# 929 of 950 at 0, 919 at 0.5, 895 at 1; docs/model_card.md). Other suites keep pi0's scale 1.
+SUITE_NOISE_SCALES = {"tabletop": 0.0}
 
 # (observation dict, prompts, step) -> (N, horizon, action_dim) numpy chunk
 ChunkPolicy = Callable[[dict, Sequence[str], int], np.ndarray]
@@ -40,6 +43,10 @@ class EvalConfig:
     execute_steps: int = 5        # actions of each 10-step chunk executed before replanning
     flow_steps: int = 10
     noise_seed: int = 0
+    # The sampler's starting noise is noise_scale · N(0, I): 1 is pi0's sampling; 0 starts every
+    # chunk's flow at the noise distribution's mean (deterministic given the observation).
+    # None: the suite's own (`SUITE_NOISE_SCALES`, else 1).
+    noise_scale: float | None = None
 
     def __post_init__(self) -> None:
         if self.trials < 1:
@@ -48,6 +55,12 @@ class EvalConfig:
             raise ValueError(f"split must be one of {sorted(SPLIT_OFFSETS)}, got {self.split!r}")
         if self.execute_steps < 1 or self.flow_steps < 1:
             raise ValueError("execute_steps and flow_steps must be >= 1")
+        if self.noise_scale is not None and (not math.isfinite(self.noise_scale) or self.noise_scale < 0):
+            raise ValueError(f"noise_scale must be a finite number >= 0, got {self.noise_scale}")
+
+    def noise_scale_for(self, suite: str) -> float:
+        """The starting-noise scale this evaluation samples at on `suite`."""
+        return self.noise_scale if self.noise_scale is not None else SUITE_NOISE_SCALES.get(suite, 1.0)
 
     def seeds(self) -> list[int]:
         return [SPLIT_OFFSETS[self.split] + i for i in range(self.trials)]
@@ -96,13 +109,15 @@ class ConditionResult:
         return d
 
 
-def model_policy(model: FlowVLA, guidance: GuidanceConfig, flow_steps: int = 10, noise_seed: int = 0) -> ChunkPolicy:
-    """A chunk policy from a FlowVLA; guidance is skipped for rows whose prompt is the negative."""
+def model_policy(model: FlowVLA, guidance: GuidanceConfig, flow_steps: int = 10, noise_seed: int = 0,
+                 noise_scale: float = 1.0) -> ChunkPolicy:
+    """A chunk policy from a FlowVLA; guidance is skipped for rows whose prompt is the negative.
+    Each chunk starts from noise_scale · N(0, I) drawn from (noise_seed, step) (`EvalConfig`)."""
 
     def act(obs: dict, prompts: Sequence[str], step: int) -> np.ndarray:
         o = observation_from_numpy(obs)
         g = torch.Generator().manual_seed(noise_seed * 1_000_003 + step)
-        noise = torch.randn(o.batch_size, model.horizon, model.action_dim, generator=g)
+        noise = torch.randn(o.batch_size, model.horizon, model.action_dim, generator=g) * noise_scale
         # When τ⁺ = τ⁻ (in-distribution, OOD location) CPG is exactly plain sampling: skip it.
         same = all(p in guidance.negative_prompts for p in prompts)
         use = None if guidance.never_active or same else guidance
@@ -187,11 +202,13 @@ def _is_lerobot(meta: dict) -> bool:
 
 def _chunk_policy(model, meta: dict, guidance: GuidanceConfig, cfg: EvalConfig) -> tuple[ChunkPolicy, int]:
     """The chunk policy of a loaded run and the camera image size it was trained on."""
+    noise_scale = cfg.noise_scale_for(meta.get("suite", "tabletop"))
     if _is_lerobot(meta):
         from delock.backends.lerobot.evaluate import lerobot_chunk_policy
 
-        return lerobot_chunk_policy(model, guidance, cfg.flow_steps, cfg.noise_seed), model.image_size
-    return model_policy(model, guidance, flow_steps=cfg.flow_steps, noise_seed=cfg.noise_seed), model.cfg.image_size
+        return lerobot_chunk_policy(model, guidance, cfg.flow_steps, cfg.noise_seed, noise_scale), model.image_size
+    return (model_policy(model, guidance, flow_steps=cfg.flow_steps, noise_seed=cfg.noise_seed, noise_scale=noise_scale),
+            model.cfg.image_size)
 
 
 def evaluate_policy(model, meta: dict, cfg: EvalConfig, guidance_scale: float = 1.0,
@@ -251,6 +268,7 @@ class EvalRunConfig:
     remote: str | None = None             # ws://host:port of `delock serve`: the policy runs there, the suite here
     task: str | None = None               # with --remote: the task (default: the server checkpoint's)
     suite: str | None = None              # tabletop or libero (default: the run's recorded suite)
+    noise_scale: float | None = None      # the sampler's starting noise scale (None: the suite's; `EvalConfig`)
 
 
 def run(cfg: EvalRunConfig) -> dict:
@@ -265,7 +283,7 @@ def run(cfg: EvalRunConfig) -> dict:
     w = cfg.guidance_scale
     if w is None:
         w = float(meta.get("guidance_scale", 1.0))
-    results = evaluate_policy(model, meta, EvalConfig(trials=cfg.trials, split=cfg.split), w)
+    results = evaluate_policy(model, meta, EvalConfig(trials=cfg.trials, split=cfg.split, noise_scale=cfg.noise_scale), w)
     report = {"run": str(cfg.run), "guidance_scale": w, "split": cfg.split,
               "conditions": [r.to_dict() for r in results]}
     atomic_write_json(Path(cfg.run) / f"eval_{cfg.split}_w{w:g}.json", report)
@@ -277,20 +295,22 @@ def run_remote(cfg: EvalRunConfig) -> dict:
     """The same evaluation with the policy behind a server (as OpenPI's LIBERO example runs).
 
     The server's w and τ⁻ apply (--guidance-scale overrides w per request); each request carries
-    the seed `model_policy` would use, so the result equals an in-process run of the same checkpoint.
+    the seed and noise scale `model_policy` would use, so the result equals an in-process run of the
+    same checkpoint.
     """
     from delock.serve.client import remote_policy
     from delock.suites.spec import TASKS
     from delock.suites.tabletop import SuiteConfig
 
-    with remote_policy(cfg.remote, guidance_scale=cfg.guidance_scale) as policy:
+    noise_scale = EvalConfig(noise_scale=cfg.noise_scale).noise_scale_for("tabletop")  # sent with every request
+    with remote_policy(cfg.remote, guidance_scale=cfg.guidance_scale, noise_scale=noise_scale) as policy:
         meta = policy.metadata
         task = cfg.task or meta.get("task")
         if task not in TASKS:
             raise ValueError(f"the server's checkpoint records no known task ({task!r}); pass --task")
         w = policy.effective_guidance_scale
         suite = SuiteConfig(image_size=meta["image_size"], action_repr=meta["action_repr"])
-        eval_cfg = EvalConfig(trials=cfg.trials, split=cfg.split)
+        eval_cfg = EvalConfig(trials=cfg.trials, split=cfg.split, noise_scale=noise_scale)
         results = [run_condition(policy, task, c, suite, eval_cfg, w) for c in TASKS[task].conditions()]
     report = {"remote": cfg.remote, "checkpoint": meta.get("checkpoint"), "task": task, "guidance_scale": w,
               "negative_prompts": meta.get("negative_prompts"), "split": cfg.split,
@@ -329,6 +349,7 @@ class QualityConfig:
     bar: float = 0.85
     out: Path | None = None          # JSON report (default: print only)
     threads: int = 1
+    noise_scale: float | None = None  # the sampler's starting noise scale (None: the suite's; `EvalConfig`)
 
 
 def quality(cfg: QualityConfig) -> list[ConditionResult]:
@@ -339,7 +360,7 @@ def quality(cfg: QualityConfig) -> list[ConditionResult]:
     path = Path(cfg.checkpoint or GENERALIST)
     model = TinyVLA.from_pretrained(path)
     results = evaluate_all_tasks(model, base_metadata(path).get("action_repr", "absolute"),
-                                 EvalConfig(trials=cfg.trials, split=cfg.split))
+                                 EvalConfig(trials=cfg.trials, split=cfg.split, noise_scale=cfg.noise_scale))
     print(f"| task | condition | prompt | success | 95% interval | meets {cfg.bar:.0%} |\n|---|---|---|---|---|---|")
     for r in results:
         lo, hi = r.interval
@@ -350,5 +371,6 @@ def quality(cfg: QualityConfig) -> list[ConditionResult]:
     if cfg.out:
         label = str(cfg.checkpoint) if cfg.checkpoint else "delock/assets/generalist (shipped)"
         atomic_write_json(Path(cfg.out), {"checkpoint": label, "trials": cfg.trials, "split": cfg.split,
+                                          "noise_scale": EvalConfig(noise_scale=cfg.noise_scale).noise_scale_for("tabletop"),
                                           "conditions": [r.to_dict(with_trials=False) for r in results]})
     return results

@@ -21,8 +21,8 @@ def run_probes(model, task: str, suite_config, names: Sequence[str] = (), scale:
     spec = TASKS[task]
     probes = [spec.probe(n) for n in names] if names else list(spec.probes())
     guidance = GuidanceConfig(scale=scale, negative_prompts=(spec.train_prompt,))
-    policy = model_policy(model, guidance, noise_seed=noise_seed)
     cfg = EvalConfig(trials=trials, split=split, noise_seed=noise_seed)
+    policy = model_policy(model, guidance, noise_seed=noise_seed, noise_scale=cfg.noise_scale_for("tabletop"))
     return [run_condition(policy, task, p, suite_config, cfg, guidance_scale=scale) for p in probes]
 
 

@@ -62,8 +62,8 @@ def record(model, task: str, condition: str, scale: float, suite_config, trials:
     spec = TASKS[task]
     cond = _condition(task, condition)
     guidance = GuidanceConfig(scale=scale, negative_prompts=(spec.train_prompt,))
-    policy = model_policy(model, guidance, noise_seed=noise_seed)
     cfg = EvalConfig(trials=trials, split=split, noise_seed=noise_seed)
+    policy = model_policy(model, guidance, noise_seed=noise_seed, noise_scale=cfg.noise_scale_for("tabletop"))
     rec = Recording(task, cond.name, cond.prompt, spec.train_prompt, scale, suite_config.action_repr, cfg.seeds())
 
     def recording_policy(obs: dict, prompts: Sequence[str], step: int) -> np.ndarray:
@@ -83,8 +83,10 @@ def record(model, task: str, condition: str, scale: float, suite_config, trials:
 def replay(model, rec: Recording, scales: Sequence[float], noise_seed: int = 0) -> dict[float, list[np.ndarray]]:
     """Chunks at every recorded observation for each scale, with the recording's noise."""
     out = {}
+    noise_scale = EvalConfig().noise_scale_for("tabletop")  # as `record` sampled
     for w in scales:
-        act = model_policy(model, GuidanceConfig(scale=float(w), negative_prompts=(rec.negative,)), noise_seed=noise_seed)
+        act = model_policy(model, GuidanceConfig(scale=float(w), negative_prompts=(rec.negative,)), noise_seed=noise_seed,
+                           noise_scale=noise_scale)
         out[float(w)] = [act(o, [rec.prompt] * len(rec.seeds), s) for o, s in zip(rec.obs, rec.steps)]
     return out
 

@@ -24,7 +24,7 @@ class RemotePolicy:
     """ChunkPolicy: (observation dict, prompts, step) -> (N, horizon, action_dim) from a server."""
 
     def __init__(self, url: str, api_key: str | None = None, guidance_scale: float | None = None,
-                 noise_seed: int = 0, timeout_s: float = 60.0):
+                 noise_seed: int = 0, noise_scale: float | None = None, timeout_s: float = 60.0):
         api_key = api_key if api_key is not None else os.environ.get(API_KEY_ENV)
         headers = {"Authorization": f"Api-Key {api_key}"} if api_key else None
         # entered by hand: websockets >= 17.1 warns when connect() is not used as a context manager
@@ -34,6 +34,7 @@ class RemotePolicy:
         self.metadata: dict[str, Any] = unpackb(self._ws.recv(timeout=timeout_s))
         self.guidance_scale = guidance_scale
         self.noise_seed = noise_seed
+        self.noise_scale = noise_scale  # None: the server's default (1)
 
     @property
     def effective_guidance_scale(self) -> float:
@@ -58,6 +59,8 @@ class RemotePolicy:
                 request[tabletop_mask_key(cam)] = np.asarray(obs["image_masks"][cam], dtype=bool)
         if self.guidance_scale is not None:
             request["guidance_scale"] = float(self.guidance_scale)
+        if self.noise_scale is not None:
+            request["noise_scale"] = float(self.noise_scale)
         return np.asarray(self.infer(request)["actions"])
 
     def close(self) -> None:

@@ -10,6 +10,8 @@ extensions, which stock clients never send) override them for one request:
     guidance_scale    number >= 0           w for this request
     seed              int in [0, 2^63)      flow noise from torch.Generator().manual_seed(seed);
                                             without it the server's own generator is used
+    noise_scale       number >= 0           the flow starts from noise_scale · that noise (default 1,
+                                            pi0's sampling; `delock eval --remote` sends the suite's)
 
 The engine serves a TinyVLA checkpoint (the backend this package ships); it needs three facts
 about the model besides the FlowVLA protocol: its cameras, image size and state size.
@@ -40,6 +42,7 @@ OPTIONAL_KEYS = {
     "negative_prompt": "str or list of str: overrides the server's negative prompts for this request",
     "guidance_scale": "number >= 0: overrides the server's w for this request",
     "seed": "int in [0, 2^63): the flow noise of this request (same seed, same chunk)",
+    "noise_scale": "number >= 0: the flow starts from noise_scale times the noise (default 1)",
 }
 
 
@@ -65,6 +68,7 @@ class Request:
     prompts: tuple[str, ...]
     guidance: GuidanceConfig
     seed: int | None
+    noise_scale: float = 1.0
 
 
 class ServedPolicy:
@@ -150,6 +154,14 @@ class ServedPolicy:
             raise BadRequest(f"'seed': expected an int in [0, 2^63), got {value!r:.40}")
         return int(value)
 
+    @staticmethod
+    def _noise_scale(obs: Mapping[str, Any]) -> float:
+        value = obs.get("noise_scale", 1.0)
+        if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)) \
+                or not np.isfinite(value) or value < 0:
+            raise BadRequest(f"'noise_scale': expected a finite number >= 0, got {value!r:.40}")
+        return float(value)
+
     def parse(self, obs: Any) -> Request:
         """Check a decoded request; every problem is a `BadRequest` naming the key."""
         if not isinstance(obs, dict):
@@ -158,7 +170,7 @@ class ServedPolicy:
             raise BadRequest("request keys must be strings")
         prompts, batch = self._prompts(obs)
         preset = choose(obs, self.presets)
-        return Request(preset.parse(obs, batch), prompts, self._guidance(obs), self._seed(obs))
+        return Request(preset.parse(obs, batch), prompts, self._guidance(obs), self._seed(obs), self._noise_scale(obs))
 
     # ---- inference ---------------------------------------------------------------------------
     def infer(self, request: Request) -> tuple[np.ndarray, float]:
@@ -168,6 +180,7 @@ class ServedPolicy:
         obs = to_observation(request.arrays, cfg.cameras, cfg.image_size, cfg.state_dim)
         generator = self._generator if request.seed is None else torch.Generator().manual_seed(request.seed)
         noise = torch.randn(obs.batch_size, self.model.horizon, self.model.action_dim, generator=generator)
+        noise = noise * request.noise_scale
         guidance = request.guidance
         # τ⁺ = τ⁻ makes CPG exactly plain sampling: skip the negative pass (as the evaluator does).
         if guidance.never_active or all(p in guidance.negative_prompts for p in request.prompts):

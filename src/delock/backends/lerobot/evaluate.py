@@ -78,7 +78,8 @@ def chunk_noise(policy, rows: int, noise_seed: int, step: int) -> torch.Tensor:
     return torch.randn(rows, cfg.chunk_size, cfg.max_action_dim, generator=g)
 
 
-def lerobot_chunk_policy(run: LerobotRun, guidance: GuidanceConfig, flow_steps: int = 10, noise_seed: int = 0):
+def lerobot_chunk_policy(run: LerobotRun, guidance: GuidanceConfig, flow_steps: int = 10, noise_seed: int = 0,
+                         noise_scale: float = 1.0):
     """`ChunkPolicy` (obs, prompts, step) -> (B, chunk_size, action_dim) numpy, unnormalised actions."""
     from delock.backends.lerobot.cpg import negative_tokens, predict_action_chunk
 
@@ -89,7 +90,7 @@ def lerobot_chunk_policy(run: LerobotRun, guidance: GuidanceConfig, flow_steps: 
     def act(obs: dict, prompts: Sequence[str], step: int) -> np.ndarray:
         raw = raw_observation(obs, prompts, cameras)
         batch = pre(dict(raw))
-        noise = chunk_noise(policy, len(prompts), noise_seed, step).to(device)
+        noise = (chunk_noise(policy, len(prompts), noise_seed, step) * noise_scale).to(device)
         # When τ⁺ = τ⁻ (in-distribution, OOD location) CPG is exactly plain sampling: skip it.
         same = all(p in guidance.negative_prompts for p in prompts)
         if guidance.never_active or same:
