@@ -90,7 +90,7 @@ def main() -> None:
                                      first_frame_share=args.first_frame_share), train_cfg, args.out, **loss)
     model.eval()
     t_train = time.time() - t0
-    policy = model_policy(model, GuidanceConfig(1.0, ()))
+    policy = model_policy(model, GuidanceConfig(1.0, ()), noise_scale=EvalConfig().noise_scale_for("tabletop"))
     rows = []
     for task, cond in conditions:
         r = run_condition(policy, task, cond, suite, EvalConfig(trials=args.trials, split="validation"))

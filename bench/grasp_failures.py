@@ -9,6 +9,7 @@ nothing within twice the radius), never reached, dropped (grasped; the goal neve
     python bench/grasp_failures.py                                    # the shipped generalist, T2-T4, T6, T7
     python bench/grasp_failures.py --checkpoint runs/generalist/model --tasks T4 --trials 50
     python bench/grasp_failures.py --tasks T4 --trace 5   # also each step of the first 5 failed trials
+    python bench/grasp_failures.py --noise-scale 1        # pi0's sampling instead of the suite's (0)
 
 A trace line reads `step:distance` to the goal's object, then `o` hand open, `C` closed, `H` holding it.
 Two more columns: trials whose hand ever closed on nothing (and how many of them still succeeded:
@@ -40,19 +41,21 @@ def main() -> None:
     ap.add_argument("--trials", type=int, default=50)
     ap.add_argument("--split", default="test")
     ap.add_argument("--trace", type=int, default=0, help="print each step of this many failed trials per condition")
+    ap.add_argument("--noise-scale", type=float, default=None, help="the sampler's starting noise scale (default: the suite's)")
     args = ap.parse_args()
     torch.set_num_threads(1)
     model = TinyVLA.from_pretrained(args.checkpoint)
     action_repr = base_metadata(args.checkpoint).get("action_repr", "absolute")
-    cfg = EvalConfig(trials=args.trials, split=args.split)
+    cfg = EvalConfig(trials=args.trials, split=args.split, noise_scale=args.noise_scale)
     suite = suite_config("tabletop", image_size=model.cfg.image_size, action_repr=action_repr)
     modes = [m for m in FAILURE_MODES if m != "door"]
-    print(f"checkpoint {args.checkpoint}, {args.trials} {args.split} trials per condition\n")
+    print(f"checkpoint {args.checkpoint}, {args.trials} {args.split} trials per condition, "
+          f"noise scale {cfg.noise_scale_for('tabletop'):g}\n")
     print("| task | condition | success | " + " | ".join(modes) + " | closed on nothing (recovered) | first close on the goal: median / p90 / max |")
     print("|---|---|---|" + "---|" * (len(modes) + 2))
     for task in args.tasks:
         guidance = GuidanceConfig(scale=1.0, negative_prompts=(TASKS[task].train_prompt,))
-        policy = model_policy(model, guidance, cfg.flow_steps, cfg.noise_seed)
+        policy = model_policy(model, guidance, cfg.flow_steps, cfg.noise_seed, cfg.noise_scale_for("tabletop"))
         for condition in TASKS[task].conditions():
             watch = GraspWatch(trace=args.trace > 0)
             result = run_condition(policy, task, condition, suite, cfg, observer=watch)

@@ -1,6 +1,7 @@
 """Time of one pre-training step of the tiny VLA (batch 32, flow + grounding loss, forward +
 backward + AdamW, one CPU thread) for the image-token grids `delock pretrain` can build:
-v4's 4 × 4, 8 × 8 (`--stem-channels 16 48`) and 8 × 8 merged to 4 × 4 (`--token-merge 2`).
+v4's 4 × 4, 8 × 8 (`--stem-channels 16 48`) and 8 × 8 merged to 4 × 4 (`--token-merge 2`), and
+the last with a 128-wide action expert (`--expert-width 128`).
 Prints medians and the ratio to 4 × 4 (the ratio is what carries across machines), then v5's
 step with torch's default CPU AdamW (the per-tensor loop) against the fused one the trainer uses.
 
@@ -24,6 +25,7 @@ GRIDS = {
     "4x4 (v4)": {},
     "8x8": {"stem_channels": (16, 48)},
     "8x8 merged to 4x4 (v5)": {"stem_channels": (16, 48), "token_merge": 2},
+    "v5, expert width 128": {"stem_channels": (16, 48), "token_merge": 2, "expert_width": 128},
 }
 V5 = "8x8 merged to 4x4 (v5)"
 

@@ -59,13 +59,15 @@ def test_scale_one_is_the_seeded_noise_and_scale_zero_the_noise_mean(model):
 
 
 def test_quality_records_its_noise_scale(tmp_path):
-    """`delock quality --noise-scale` reaches the evaluator and its JSON (one trial per condition)."""
+    """`delock quality --noise-scale/--execute-steps` reach the evaluator and its JSON (one trial per condition)."""
     from delock.cli import main
 
     torch.manual_seed(0)
     cfg = TinyVLAConfig.preset("debug", words=vocabulary([]), image_size=64, stem_channels=(8, 8, 8))
     TinyVLA(cfg).save_pretrained(tmp_path / "m", metadata={"kind": "generalist", "action_repr": "absolute"})
-    main(["quality", "--checkpoint", str(tmp_path / "m"), "--trials", "1", "--noise-scale", "0",
+    main(["quality", "--checkpoint", str(tmp_path / "m"), "--trials", "1", "--noise-scale", "0.5", "--execute-steps", "3",
           "--out", str(tmp_path / "q.json")])
     report = json.loads((tmp_path / "q.json").read_text())
-    assert report["noise_scale"] == 0.0 and len(report["conditions"]) == 19
+    assert report["noise_scale"] == 0.5 and report["execute_steps"] == 3 and len(report["conditions"]) == 19
+    main(["quality", "--checkpoint", str(tmp_path / "m"), "--trials", "1", "--out", str(tmp_path / "d.json")])
+    assert json.loads((tmp_path / "d.json").read_text())["noise_scale"] == 0.0  # the embedded suite's own

@@ -350,6 +350,7 @@ class QualityConfig:
     out: Path | None = None          # JSON report (default: print only)
     threads: int = 1
     noise_scale: float | None = None  # the sampler's starting noise scale (None: the suite's; `EvalConfig`)
+    execute_steps: int = 5           # actions of each chunk executed before replanning (`EvalConfig`)
 
 
 def quality(cfg: QualityConfig) -> list[ConditionResult]:
@@ -360,7 +361,8 @@ def quality(cfg: QualityConfig) -> list[ConditionResult]:
     path = Path(cfg.checkpoint or GENERALIST)
     model = TinyVLA.from_pretrained(path)
     results = evaluate_all_tasks(model, base_metadata(path).get("action_repr", "absolute"),
-                                 EvalConfig(trials=cfg.trials, split=cfg.split, noise_scale=cfg.noise_scale))
+                                 EvalConfig(trials=cfg.trials, split=cfg.split, noise_scale=cfg.noise_scale,
+                                            execute_steps=cfg.execute_steps))
     print(f"| task | condition | prompt | success | 95% interval | meets {cfg.bar:.0%} |\n|---|---|---|---|---|---|")
     for r in results:
         lo, hi = r.interval
@@ -372,5 +374,6 @@ def quality(cfg: QualityConfig) -> list[ConditionResult]:
         label = str(cfg.checkpoint) if cfg.checkpoint else "delock/assets/generalist (shipped)"
         atomic_write_json(Path(cfg.out), {"checkpoint": label, "trials": cfg.trials, "split": cfg.split,
                                           "noise_scale": EvalConfig(noise_scale=cfg.noise_scale).noise_scale_for("tabletop"),
+                                          "execute_steps": cfg.execute_steps,
                                           "conditions": [r.to_dict(with_trials=False) for r in results]})
     return results
