@@ -360,9 +360,8 @@ def quality(cfg: QualityConfig) -> list[ConditionResult]:
     torch.set_num_threads(cfg.threads)
     path = Path(cfg.checkpoint or GENERALIST)
     model = TinyVLA.from_pretrained(path)
-    results = evaluate_all_tasks(model, base_metadata(path).get("action_repr", "absolute"),
-                                 EvalConfig(trials=cfg.trials, split=cfg.split, noise_scale=cfg.noise_scale,
-                                            execute_steps=cfg.execute_steps))
+    eval_cfg = EvalConfig(trials=cfg.trials, split=cfg.split, noise_scale=cfg.noise_scale, execute_steps=cfg.execute_steps)
+    results = evaluate_all_tasks(model, base_metadata(path).get("action_repr", "absolute"), eval_cfg)
     print(f"| task | condition | prompt | success | 95% interval | meets {cfg.bar:.0%} |\n|---|---|---|---|---|---|")
     for r in results:
         lo, hi = r.interval
@@ -373,7 +372,7 @@ def quality(cfg: QualityConfig) -> list[ConditionResult]:
     if cfg.out:
         label = str(cfg.checkpoint) if cfg.checkpoint else "delock/assets/generalist (shipped)"
         atomic_write_json(Path(cfg.out), {"checkpoint": label, "trials": cfg.trials, "split": cfg.split,
-                                          "noise_scale": EvalConfig(noise_scale=cfg.noise_scale).noise_scale_for("tabletop"),
+                                          "noise_scale": eval_cfg.noise_scale_for("tabletop"),
                                           "execute_steps": cfg.execute_steps,
                                           "conditions": [r.to_dict(with_trials=False) for r in results]})
     return results

@@ -36,6 +36,7 @@ class Recording:
     episode_steps: np.ndarray | None = None                # (N,) steps each episode lasted
     success: np.ndarray | None = None
     acted_on: list = field(default_factory=list)
+    noise_scale: float = 1.0                               # the starting-noise scale the chunks were sampled at
 
     def live(self, k: int) -> np.ndarray:
         """(N,) whether each episode was still running at decision k."""
@@ -63,8 +64,9 @@ def record(model, task: str, condition: str, scale: float, suite_config, trials:
     cond = _condition(task, condition)
     guidance = GuidanceConfig(scale=scale, negative_prompts=(spec.train_prompt,))
     cfg = EvalConfig(trials=trials, split=split, noise_seed=noise_seed)
-    policy = model_policy(model, guidance, noise_seed=noise_seed, noise_scale=cfg.noise_scale_for("tabletop"))
-    rec = Recording(task, cond.name, cond.prompt, spec.train_prompt, scale, suite_config.action_repr, cfg.seeds())
+    rec = Recording(task, cond.name, cond.prompt, spec.train_prompt, scale, suite_config.action_repr, cfg.seeds(),
+                    noise_scale=cfg.noise_scale_for("tabletop"))
+    policy = model_policy(model, guidance, noise_seed=noise_seed, noise_scale=rec.noise_scale)
 
     def recording_policy(obs: dict, prompts: Sequence[str], step: int) -> np.ndarray:
         chunk = policy(obs, prompts, step)
@@ -83,10 +85,9 @@ def record(model, task: str, condition: str, scale: float, suite_config, trials:
 def replay(model, rec: Recording, scales: Sequence[float], noise_seed: int = 0) -> dict[float, list[np.ndarray]]:
     """Chunks at every recorded observation for each scale, with the recording's noise."""
     out = {}
-    noise_scale = EvalConfig().noise_scale_for("tabletop")  # as `record` sampled
     for w in scales:
         act = model_policy(model, GuidanceConfig(scale=float(w), negative_prompts=(rec.negative,)), noise_seed=noise_seed,
-                           noise_scale=noise_scale)
+                           noise_scale=rec.noise_scale)
         out[float(w)] = [act(o, [rec.prompt] * len(rec.seeds), s) for o, s in zip(rec.obs, rec.steps)]
     return out
 
