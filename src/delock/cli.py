@@ -27,6 +27,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
                             "write a demo dataset as a LeRobotDataset v3 (needs delock[lerobot])"),
     "lerobot posttrain": ("delock.backends.lerobot.posttrain:LerobotPosttrainConfig:run",
                           "a recipe on a LeRobot pi0.5/pi0/SmolVLA checkpoint + LeRobotDataset (needs delock[lerobot])"),
+    "lerobot memory": ("delock.backends.lerobot.memory:MemoryConfig:run",
+                       "estimated peak memory of a LeRobot post-training step (needs delock[lerobot]; no download)"),
     "suite show": ("delock.suites.tabletop.show:ShowConfig:run", "render a task's first frames (both cameras) and an expert GIF"),
     "analyze attention": ("delock.analysis.commands:AttentionConfig:attention",
                           "prompt-token attention on image patches, two prompts side by side, mass on the instructed object"),

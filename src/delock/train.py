@@ -3,9 +3,12 @@
 AdamW, grad-norm clip, linear warm-up then constant LR, no EMA (the benchmark's post-training
 settings; pre-training may decay the LR with a cosine).
 Runs under `accelerate launch` / `torchrun` (DDP; the model is called through its forward so DDP
-sees it): every process draws the same global batch of `batch_size` rows and trains on its own
-contiguous share of them (`shard_batch`), so a 2-process run sees the samples a 1-process run
-sees, in half the compute per process. Each step's batch and flow noise are derived from (seed,
+sees it): each process trains on its own contiguous share of the step's global batch of
+`batch_size` rows (a source with a `shard` method loads only that share; otherwise the global
+batch is drawn and sliced by `shard_batch`), so a 2-process run sees the samples a 1-process run
+sees, in half the compute per process. `micro_batch_size` splits a process's share into
+micro-batches whose gradients accumulate (DDP synchronises once, on the last); the anchor's
+penalty is added once per step. Each step's batch and flow noise are derived from (seed,
 step, process) alone, so a run that is killed and resumed from its last checkpoint (with as
 many processes) reproduces the uninterrupted loss curve. The main process alone writes
 metrics.jsonl (losses averaged over the processes) and checkpoints.
@@ -52,10 +55,14 @@ class TrainConfig:
     seed: int = 0
     log_every: int = 25
     checkpoint_every: int = 500
+    micro_batch_size: int = 0             # rows per forward/backward (0: a process's whole share, no accumulation)
 
     def __post_init__(self) -> None:
         if self.steps < 1 or self.batch_size < 1:
             raise ValueError("steps and batch_size must be >= 1")
+        if self.micro_batch_size < 0 or (self.micro_batch_size and self.batch_size % self.micro_batch_size):
+            raise ValueError(f"micro_batch_size must be 0 or divide batch_size {self.batch_size}, "
+                             f"got {self.micro_batch_size}")
         if not self.lr > 0:
             raise ValueError(f"lr must be > 0, got {self.lr}")
         if self.warmup_steps < 0 or self.anchor_lambda < 0 or self.weight_decay < 0 or self.grad_clip <= 0:
@@ -69,8 +76,29 @@ class TrainConfig:
 
 
 class BatchSource(Protocol):
+    """Training batches. A source may also define `shard(step, batch_size, seed, rank, world)`:
+    process `rank`'s share of `batch(step, batch_size, seed)`, loaded alone (the trainer uses it
+    when present, so no process loads rows it does not train on)."""
+
     def batch(self, step: int, batch_size: int, seed: int) -> TrainBatch:
         """The training batch of `step`: a pure function of (step, batch_size, seed)."""
+
+
+def process_share(data: BatchSource, step: int, batch_size: int, seed: int, rank: int, world: int):
+    """Process `rank`'s contiguous share of the step's global batch."""
+    shard = getattr(data, "shard", None)
+    if shard is not None:
+        return shard(step, batch_size, seed, rank, world)
+    return shard_batch(data.batch(step, batch_size, seed), rank, world)
+
+
+def process_device(cpu: bool) -> torch.device:
+    """This process's device under accelerate (cuda:<local rank> under `accelerate launch` /
+    `torchrun`): a model must be placed there before its anchor snapshots θ_pre. The state is
+    accelerate's process-wide one, which `train`'s Accelerator then shares."""
+    from accelerate import PartialState
+
+    return PartialState(cpu=cpu).device
 
 
 # loss_fn(model, batch, generator) -> (scalar loss, extra metrics)
@@ -127,25 +155,39 @@ def train(
     stop_after: int | None = None,
     progress: bool = True,
     extra_parameters: list[nn.Parameter] | None = None,
+    cpu: bool | None = None,
+    find_unused_parameters: bool = False,
+    autocast_dtype: torch.dtype | None = None,
 ) -> nn.Module:
     """Train `model` in place for cfg.steps steps and return it.
 
     Which parameters train is decided before this call (requires_grad, set by the recipe);
     the anchor (if any) must have been created on the starting weights. `stop_after`
     interrupts the run after that many steps (tests use it to simulate a kill).
-    `extra_parameters` are trained too (e.g. a recipe's projector head).
+    `extra_parameters` are trained too (e.g. a recipe's projector head). `cpu` forces the CPU
+    (default: CUDA when there is one); `find_unused_parameters` tells DDP that some trainable
+    parameters get no gradient (LeRobot's last VLM layer feeds nothing the loss sees);
+    `autocast_dtype` runs the loss under torch.autocast (bf16 models, as lerobot-train does); the
+    anchor's penalty always runs outside it, in fp32.
     """
     from accelerate import Accelerator
+    from accelerate.utils import DistributedDataParallelKwargs
     from tqdm.auto import tqdm
 
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     if cfg.anchor_lambda > 0 and anchor is None:
         raise ValueError("anchor_lambda > 0 needs a DriftAnchor on the visual encoder")
-    accelerator = Accelerator(cpu=not torch.cuda.is_available())
+    accelerator = Accelerator(cpu=not torch.cuda.is_available() if cpu is None else cpu,
+                              kwargs_handlers=[DistributedDataParallelKwargs(find_unused_parameters=find_unused_parameters)])
     rank, world, main = accelerator.process_index, accelerator.num_processes, accelerator.is_main_process
     if cfg.batch_size % world:
         raise ValueError(f"batch_size {cfg.batch_size} does not split over {world} processes")
+    share = cfg.batch_size // world
+    micro = cfg.micro_batch_size or share
+    if share % micro:
+        raise ValueError(f"a process's share of {share} rows does not split into micro-batches of {micro}")
+    n_micro = share // micro
     groups = optimizer_param_groups(model, anchor=anchor, weight_decay=cfg.weight_decay, lr=cfg.lr)
     if extra_parameters:
         groups.append({"params": list(extra_parameters), "weight_decay": cfg.weight_decay, "lr": cfg.lr})
@@ -187,17 +229,30 @@ def train(
     with open(run_dir / "metrics.jsonl", "a") if main else contextlib.nullcontext() as log:
         for step in bar:
             generator = torch.Generator().manual_seed(_step_seed(cfg.seed, step, rank))
-            batch = shard_batch(data.batch(step, cfg.batch_size, cfg.seed), rank, world)
-            loss, metrics = loss_fn(model, batch, generator)
-            total = loss
-            penalty = None
-            if anchor is not None and cfg.anchor_mode == "coupled" and cfg.anchor_lambda > 0:
-                penalty = anchor.penalty()
-                total = loss + cfg.anchor_lambda * penalty
-            if not torch.isfinite(total):
-                raise FloatingPointError(f"non-finite loss at step {step}: {total.item()}")
+            batch = process_share(data, step, cfg.batch_size, cfg.seed, rank, world)
             optimizer.zero_grad(set_to_none=True)
-            accelerator.backward(total)
+            penalty = None
+            step_losses: list[Tensor] = []
+            step_metrics: list[dict[str, float]] = []
+            for k in range(n_micro):
+                part = shard_batch(batch, k, n_micro)
+                last = k == n_micro - 1
+                # DDP all-reduces the gradients once per step, on the last micro-batch's backward
+                with contextlib.nullcontext() if last or world == 1 else accelerator.no_sync(model):
+                    with torch.autocast(accelerator.device.type, dtype=autocast_dtype) if autocast_dtype \
+                            else contextlib.nullcontext():
+                        loss, metrics = loss_fn(model, part, generator)
+                    total = loss / n_micro
+                    if last and anchor is not None and cfg.anchor_mode == "coupled" and cfg.anchor_lambda > 0:
+                        penalty = anchor.penalty()  # once per step, fp32, outside autocast
+                        total = total + cfg.anchor_lambda * penalty
+                    if not torch.isfinite(total):
+                        raise FloatingPointError(f"non-finite loss at step {step}: {total.item()}")
+                    accelerator.backward(total)
+                step_losses.append(loss.detach().float())
+                step_metrics.append(metrics)
+            loss = torch.stack(step_losses).mean()
+            metrics = {k: sum(m[k] for m in step_metrics) / n_micro for k in step_metrics[0]}
             grad_norm = accelerator.clip_grad_norm_(trainable, cfg.grad_clip)
             optimizer.step()
             lr = scheduler.get_last_lr()[0]

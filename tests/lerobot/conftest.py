@@ -38,5 +38,6 @@ def posttrained(tmp_path_factory):
     with tiny_lerobot():
         cli.main(["lerobot", "posttrain", "--policy-path", str(ckpt), "--dataset", str(root / "ds"),
                   "--out", str(root / "run"), "--steps", "2", "--batch-size", "2", "--log-every", "1",
-                  "--lr", "1e-3", "--tokenizer", str(ckpt / "tokenizer"), "--threads", "1"])
+                  "--lr", "1e-3", "--tokenizer", str(ckpt / "tokenizer"), "--threads", "1",
+                  "--device", "cpu", "--num-workers", "0", "--dtype", "float32"])
     return root, demos

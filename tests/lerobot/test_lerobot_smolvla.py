@@ -199,7 +199,8 @@ def test_two_step_anchored_posttrain_and_cpg_on_the_export(posttrained, tmp_path
     ckpt = save_tiny_checkpoint(tmp_path / "ckpt", "smolvla", seed=3, cameras=tuple(demos.images))
     cli.main(["lerobot", "posttrain", "--backend", "lerobot-smolvla", "--policy-path", str(ckpt),
               "--dataset", str(root / "ds"), "--out", str(tmp_path / "run"), "--steps", "2", "--batch-size", "2",
-              "--log-every", "1", "--lr", "1e-3", "--tokenizer", str(ckpt / "tokenizer"), "--threads", "1"])
+              "--log-every", "1", "--lr", "1e-3", "--tokenizer", str(ckpt / "tokenizer"), "--threads", "1",
+              "--device", "cpu", "--num-workers", "0"])
     rows = [json.loads(x) for x in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
     assert [r["step"] for r in rows] == [1, 2]
     assert rows[0]["anchor_penalty"] == 0.0 < rows[1]["anchor_penalty"]  # θ_v = θ_pre before the first step

@@ -40,6 +40,23 @@ def stack_tokens(groups: Sequence[tuple[Tensor, Tensor]]) -> tuple[Tensor, Tenso
     return torch.cat(tokens), torch.cat(masks)
 
 
+@contextlib.contextmanager
+def shadowed(obj, name: str, value) -> Iterator[None]:
+    """While open, the instance attribute `name` of `obj` is `value`; then whatever was there
+    before comes back: the class's method, or an instance attribute of its own (LeRobot's
+    `compile_model` stores the compiled `sample_actions` on the instance, which must survive)."""
+    missing = object()
+    before = obj.__dict__.get(name, missing)
+    setattr(obj, name, value)
+    try:
+        yield
+    finally:
+        if before is missing:
+            delattr(obj, name)
+        else:
+            setattr(obj, name, before)
+
+
 def _image_encoder_owner(model):
     return model.paligemma_with_expert if hasattr(model, "paligemma_with_expert") else model.vlm_with_expert
 
@@ -55,11 +72,8 @@ def _encode_images_once(model, rows: int, groups: int) -> Iterator[None]:
         features = encode(image[:rows])
         return features.repeat(groups, *([1] * (features.dim() - 1)))
 
-    owner.embed_image = tiled  # an instance attribute shadows the method for this call only
-    try:
+    with shadowed(owner, "embed_image", tiled):
         yield
-    finally:
-        del owner.embed_image
 
 
 def _sliced(prefix: Prefix, rows: int) -> Prefix:
@@ -126,12 +140,9 @@ def cpg_sampling(policy, guidance: GuidanceConfig, negatives: Sequence[tuple[Ten
         yield
         return
     model = policy.model
-    model.sample_actions = functools.partial(guided_sample_actions, model, family_of(policy), guidance,
-                                             list(negatives))
-    try:
+    with shadowed(model, "sample_actions", functools.partial(guided_sample_actions, model, family_of(policy),
+                                                             guidance, list(negatives))):
         yield
-    finally:
-        del model.sample_actions
 
 
 def predict_action_chunk(policy, batch: dict, guidance: GuidanceConfig,

@@ -10,7 +10,7 @@ records them, so `delock eval` knows which suite task and action space to roll t
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -96,42 +96,107 @@ def run_export(cfg: ExportConfig) -> Path:
     return cfg.out
 
 
+def _repo_and_root(dataset: str | Path) -> tuple[str, Path | None]:
+    local = Path(dataset)
+    return (local.name, local) if local.exists() else (str(dataset), None)
+
+
+def open_metadata(dataset: str | Path):
+    """A LeRobotDataset's metadata (features, stats, tasks) by local root or hub repo id, without its frames."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
+
+    repo_id, root = _repo_and_root(dataset)
+    return LeRobotDatasetMetadata(repo_id, root=root)
+
+
 def open_dataset(dataset: str | Path, chunk_size: int, fps: int | None = None):
     """A LeRobotDataset by local root or hub repo id, returning `chunk_size` future actions per frame."""
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-    local = Path(dataset)
-    repo_id, root = (local.name, local) if local.exists() else (str(dataset), None)
-    meta = LeRobotDatasetMetadata(repo_id, root=root)
-    fps = fps or meta.fps
+    repo_id, root = _repo_and_root(dataset)
+    fps = fps or open_metadata(dataset).fps
     return LeRobotDataset(repo_id, root=root, delta_timestamps={"action": [i / fps for i in range(chunk_size)]})
 
 
-@dataclass(frozen=True)
+# Keys the batch source adds after preprocessing, read (and removed) by the loss: the global
+# batch's row of each sample and the step's noise seed, so flow noise and times are a function
+# of (seed, step, row) whatever the number of processes and micro-batches.
+ROW = "delock.row"
+NOISE_SEED = "delock.noise_seed"
+GLOBAL_ROWS = "delock.global_rows"
+
+
+class _StepIndices:
+    """A DataLoader batch sampler: process `rank`'s share of each step's rows, from `first` on."""
+
+    def __init__(self, source: LeRobotBatches, first: int, batch_size: int, seed: int, rank: int, world: int):
+        self.source, self.first, self.args = source, first, (batch_size, seed, rank, world)
+
+    def __iter__(self):
+        step = self.first
+        while True:
+            yield self.source.share_indices(step, *self.args).tolist()
+            step += 1
+
+
 class LeRobotBatches:
-    """A BatchSource over a LeRobotDataset: the frames of a step depend only on (seed, step); the
-    batch is collated and run through the policy's preprocessor (normalise, tokenize, device)."""
+    """A BatchSource over a LeRobotDataset: the frames of a step depend only on (seed, step); a
+    process loads its own share only (`shard`), collated and run through the policy's
+    preprocessor (rename, normalise, tokenize, device). With `num_workers` > 0 a DataLoader
+    decodes the coming steps' frames in worker processes while the current step trains.
+    `fill_task` is the prompt of frames whose task string is empty (the dataset's own otherwise)."""
 
-    dataset: Any
-    preprocessor: Any
-    task_override: str | None = None   # train every frame on this prompt instead of the dataset's task
-    _n: int = field(init=False, default=0)
-
-    def __post_init__(self) -> None:
-        object.__setattr__(self, "_n", len(self.dataset))
+    def __init__(self, dataset, preprocessor, num_workers: int = 0, fill_task: str | None = None,
+                 pin_memory: bool = False) -> None:
+        if num_workers < 0:
+            raise ValueError(f"num_workers must be >= 0, got {num_workers}")
+        self.dataset, self.preprocessor, self.num_workers = dataset, preprocessor, num_workers
+        self.fill_task, self.pin_memory = fill_task, pin_memory
+        self._n = len(dataset)
         if self._n == 0:
             raise ValueError("the LeRobotDataset has no frames")
+        self._stream: tuple[tuple, int, Any] | None = None  # (args, next step, iterator)
+
+    def indices(self, step: int, batch_size: int, seed: int) -> np.ndarray:
+        return np.random.default_rng([seed, step]).integers(0, self._n, size=batch_size)
+
+    def share_indices(self, step: int, batch_size: int, seed: int, rank: int, world: int) -> np.ndarray:
+        if batch_size % world or not 0 <= rank < world:
+            raise ValueError(f"cannot give process {rank} of {world} an equal share of {batch_size} rows")
+        share = batch_size // world
+        return self.indices(step, batch_size, seed)[rank * share:(rank + 1) * share]
 
     def batch(self, step: int, batch_size: int, seed: int) -> dict:
-        rng = np.random.default_rng([seed, step])
-        items = [self.dataset[int(i)] for i in rng.integers(0, self._n, size=batch_size)]
-        batch = torch.utils.data.default_collate(items)
-        if self.task_override is not None:
-            batch["task"] = [self.task_override] * batch_size
-        return self.preprocessor(batch)
+        return self.shard(step, batch_size, seed, 0, 1)
+
+    def shard(self, step: int, batch_size: int, seed: int, rank: int, world: int) -> dict:
+        if self.num_workers == 0:
+            items = [self.dataset[int(i)] for i in self.share_indices(step, batch_size, seed, rank, world)]
+            raw = torch.utils.data.default_collate(items)
+        else:
+            raw = self._prefetched(step, (batch_size, seed, rank, world))
+        if self.fill_task is not None:
+            raw["task"] = [t if t.strip() else self.fill_task for t in raw["task"]]
+        batch = self.preprocessor(raw)
+        share = batch_size // world
+        batch[ROW] = torch.arange(rank * share, (rank + 1) * share)
+        batch[NOISE_SEED] = int(np.random.default_rng([seed, step, 7]).integers(2**62))
+        batch[GLOBAL_ROWS] = batch_size
+        return batch
+
+    def _prefetched(self, step: int, args: tuple) -> dict:
+        if self._stream is None or self._stream[0] != args or self._stream[1] != step:
+            loader = torch.utils.data.DataLoader(self.dataset, batch_sampler=_StepIndices(self, step, *args),
+                                                 num_workers=self.num_workers, pin_memory=self.pin_memory,
+                                                 persistent_workers=False)
+            self._stream = (args, step, iter(loader))
+        args, _, it = self._stream
+        raw = next(it)
+        self._stream = (args, step + 1, it)
+        return raw
 
 
 def dataset_tasks(dataset) -> list[str]:
-    """The dataset's task strings (the prompts it was recorded with)."""
-    tasks = dataset.meta.tasks
+    """The task strings (the prompts the frames were recorded with) of a dataset or its metadata."""
+    tasks = getattr(dataset, "meta", dataset).tasks
     return list(tasks.index) if hasattr(tasks, "index") else list(tasks)

@@ -35,15 +35,21 @@ class LerobotRun:
     policy: Any
     preprocessor: Any
     postprocessor: Any
+    # dataset camera key → policy camera key (the run's metadata; None: the policy's own names)
+    camera_map: dict[str, str] | None = None
 
     @property
     def cameras(self) -> tuple[str, ...]:
-        return tuple(k[len(IMAGE_KEY):] for k in self.policy.config.image_features)
+        """The env's camera names the run was trained on (the dataset's, before any renaming;
+        the preprocessor's rename step maps them onto the policy's)."""
+        keys = self.camera_map if self.camera_map is not None else self.policy.config.image_features
+        return tuple(k[len(IMAGE_KEY):] for k in keys)
 
     @property
     def image_size(self) -> int:
         """The side of the camera frames the policy was trained on (the suite renders at this size)."""
-        shapes = {tuple(f.shape[1:]) for f in self.policy.config.image_features.values()}
+        used = self.camera_map.values() if self.camera_map is not None else self.policy.config.image_features
+        shapes = {tuple(self.policy.config.image_features[k].shape[1:]) for k in used}
         if len(shapes) != 1 or len(next(iter(shapes))) != 2 or len(set(next(iter(shapes)))) != 1:
             raise ValueError(f"the embedded suite renders square cameras of one size; the policy expects {shapes}")
         return int(next(iter(shapes))[0])
@@ -114,8 +120,9 @@ def load_lerobot_run(run_dir: str | Path, meta: dict, device: str | None = None)
                                 "is this a `delock lerobot posttrain` run?")
     policy, _ = load_policy(meta["backend"], str(model_dir), device)
     tokenizer = model_dir / "tokenizer"
-    pre, post = load_processors(policy, str(model_dir), tokenizer=str(tokenizer) if tokenizer.is_dir() else None)
-    return LerobotRun(policy.eval(), pre, post)
+    pre, post = load_processors(policy, str(model_dir), tokenizer=str(tokenizer) if tokenizer.is_dir() else None,
+                                rename_map=meta.get("rename_map"))
+    return LerobotRun(policy.eval(), pre, post, meta.get("cameras"))
 
 
 def suite_metadata(meta: dict) -> dict:

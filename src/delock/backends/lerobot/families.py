@@ -45,6 +45,9 @@ class Family:
     denoise: Callable[..., Tensor]
     # pi0/pi0.5's samplers take `num_steps`; SmolVLA's ignores it and always runs config.num_steps
     takes_num_steps: bool = True
+    # pi0/pi0.5's configs have `dtype` (bfloat16 keeps the vision path fp32) and `gradient_checkpointing`;
+    # SmolVLA's config has neither in LeRobot 0.6
+    memory_options: bool = True
 
     def policy_class(self):
         module, name = self.policy_path.split(":")
@@ -116,7 +119,8 @@ FAMILIES: dict[str, Family] = {f.backend: f for f in (
            projections=("model.state_proj.*", "model.action_in_proj.*", "model.action_out_proj.*",
                         "model.action_time_mlp_in.*", "model.action_time_mlp_out.*"),
            state_in_prefix=True, state_in_suffix=False, state_in_prompt=False,
-           prefix=_smolvla_prefix, denoise=_smolvla_denoise, takes_num_steps=False),
+           prefix=_smolvla_prefix, denoise=_smolvla_denoise, takes_num_steps=False,
+           memory_options=False),
 )}
 
 

@@ -1,14 +1,20 @@
 """`delock lerobot posttrain`: a delock recipe on a LeRobot policy and a LeRobotDataset.
 
-The policy loads exactly as `lerobot-train --policy.path` loads it (`<Policy>.from_pretrained`,
-processors from the checkpoint with the dataset's statistics); delock's trainer (`delock.train`)
-runs the steps with LeRobot's own `policy.forward(batch)` loss. A run directory holds:
+The policy loads as `lerobot-train --policy.path` loads it: the action feature from the dataset,
+the checkpoint's cameras with `--rename-map` (dataset key → policy key) applied by the
+preprocessor, the normaliser given the dataset's statistics *and* the features and norm map
+(`features.py` matches the two sides first and names the keys that do not match). delock's
+trainer (`delock.train`) runs the steps with LeRobot's own `policy.forward(batch)` loss, under
+accelerate (one process or `accelerate launch` / `torchrun`), in the checkpoint's fp32 or in
+bf16 (`--dtype`; adapters, trained projections, the anchor and its penalty stay fp32), with
+gradient checkpointing and micro-batches when asked. A run directory holds:
 
     adapters.safetensors   LoRA recipes: the adapters + the fully trained parameters (base = metadata["policy_path"])
     model/                 merged export: config.json + model.safetensors + processor JSON, loadable by
                            the stock `PI05Policy.from_pretrained` (or PI0Policy / SmolVLAPolicy); with
                            --tokenizer, that tokenizer in model/tokenizer/ (the run then evaluates offline)
-    metadata.json          backend, recipe, LoRA groups, trained prompt (= CPG's τ⁻), drift, configs;
+    metadata.json          backend, recipe, LoRA groups, trained prompts (the dataset's tasks = CPG's τ⁻),
+                           cameras and rename map, drift, configs;
                            suite / task / action_repr when the dataset came from `delock data export-lerobot`
     param_groups.txt       parts of the policy: trainable / frozen / anchored / LoRA counts
     metrics.jsonl, checkpoint/   from the trainer (loss, anchor penalty, vision drift per logged step)
@@ -16,11 +22,14 @@ runs the steps with LeRobot's own `policy.forward(batch)` loss. A run directory 
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Literal
 
 import torch
+from accelerate import PartialState
 
 from delock.checkpoint import atomic_write_json, save_tensors
 from delock.lora import lora_state_dict, merged_state_dict
@@ -37,21 +46,29 @@ class LerobotPosttrainConfig:
     out: Path
     backend: str = "lerobot-pi05"      # lerobot-pi05 | lerobot-pi0 | lerobot-smolvla
     recipe: str = "delock"
+    # dataset key → policy key, e.g. observation.images.front observation.images.base_0_rgb
+    rename_map: dict[str, str] = field(default_factory=dict)
+    device: Literal["cuda", "cpu"] = "cuda"  # cuda: this process's GPU (an error if CUDA is not usable)
+    # None: bfloat16 on pi0 / pi0.5 (vision path, adapters, trained projections and anchor stay fp32), float32 on SmolVLA
+    dtype: Literal["float32", "bfloat16"] | None = None
+    gradient_checkpointing: bool | None = None  # None: on for pi0 / pi0.5 (SmolVLA's config has no such option)
     steps: int = 1000
     lr: float = 2.5e-5                 # LeRobot's pi0.5 peak LR
-    batch_size: int = 8
+    batch_size: int = 32               # the global batch (all processes together), the paper's
+    micro_batch_size: int = 0          # rows per forward/backward per process (0: the process's whole share)
     warmup_steps: int = 0
     lam: float = 1e-3                  # vision-anchor λ (anchored recipes only)
     anchor_mode: str = "coupled"
     anchor_projector: bool = False     # count the vision → VLM projector as part of θ_v
     weight_decay: float = 0.01
-    train_prompt: str | None = None    # default: the dataset's task (must be one)
+    train_prompt: str | None = None    # the prompt of frames that have no task string (the dataset's own otherwise)
     tokenizer: str | None = None       # a local tokenizer dir (default: the checkpoint's, from the hub cache)
-    device: str | None = None          # default: cuda when available
+    num_workers: int = 4               # DataLoader workers decoding frames ahead of the step
     seed: int = 0
     log_every: int = 25
     checkpoint_every: int = 500
     threads: int = 0                   # torch CPU threads (0: torch's default)
+    memory_check: bool = True          # refuse a run whose estimated peak exceeds the visible GPU's memory
 
     def __post_init__(self) -> None:
         get_recipe(self.recipe)  # unknown names fail before any model loads
@@ -59,44 +76,124 @@ class LerobotPosttrainConfig:
 
         if self.backend not in FAMILIES:
             raise ValueError(f"unknown LeRobot backend {self.backend!r}; choose from {sorted(FAMILIES)}")
+        family = FAMILIES[self.backend]
+        if not family.memory_options and (self.dtype == "bfloat16" or self.gradient_checkpointing):
+            raise ValueError(f"{self.backend}'s LeRobot config has no dtype / gradient_checkpointing option; "
+                             "leave --dtype and --gradient-checkpointing unset")
         if self.lam < 0:
             raise ValueError(f"lam must be >= 0, got {self.lam}")
+        if self.num_workers < 0:
+            raise ValueError(f"num_workers must be >= 0, got {self.num_workers}")
+        self.train_config()  # batch / micro-batch / step checks, before any model loads
+
+    @property
+    def resolved_dtype(self) -> str:
+        from delock.backends.lerobot.families import FAMILIES
+
+        return self.dtype or ("bfloat16" if FAMILIES[self.backend].memory_options else "float32")
+
+    @property
+    def resolved_checkpointing(self) -> bool:
+        from delock.backends.lerobot.families import FAMILIES
+
+        return FAMILIES[self.backend].memory_options if self.gradient_checkpointing is None else self.gradient_checkpointing
+
+    def train_config(self, anchored: bool = True) -> TrainConfig:
+        return TrainConfig(steps=self.steps, batch_size=self.batch_size, lr=self.lr, warmup_steps=self.warmup_steps,
+                           weight_decay=self.weight_decay, seed=self.seed, log_every=self.log_every,
+                           checkpoint_every=self.checkpoint_every, anchor_mode=self.anchor_mode,
+                           anchor_lambda=self.lam if anchored else 0.0, micro_batch_size=self.micro_batch_size)
 
 
-def load_policy(backend: str, policy_path: str, device: str | None = None):
+def resolve_device(device: str) -> torch.device:
+    """This process's device: 'cpu', or 'cuda' = the GPU accelerate gives this process. CUDA
+    asked for and not usable is an error, never a silent CPU run."""
+    from delock.train import process_device
+
+    if device not in ("cpu", "cuda"):
+        raise ValueError(f"device must be 'cuda' or 'cpu', got {device!r}")
+    if device == "cuda" and not torch.cuda.is_available():
+        raise RuntimeError(f"--device cuda: CUDA is not usable here (torch {torch.__version__}, built for CUDA "
+                           f"{torch.version.cuda}; torch.cuda.is_available() is False: no GPU, or a driver older "
+                           "than the build needs). Pass --device cpu to train on the CPU.")
+    return process_device(cpu=device == "cpu")
+
+
+def load_config(backend: str, policy_path: str):
+    """The checkpoint's policy config (no weights)."""
     from delock.backends.lerobot import require_lerobot
     from delock.backends.lerobot.families import get_family
 
     require_lerobot()
+    return get_family(backend).policy_class().config_class.from_pretrained(policy_path)
+
+
+def load_policy(backend: str, policy_path: str, device: str | torch.device | None = None, config=None):
+    """The checkpoint's policy on `device` (None: cuda when available), with `config` in place of
+    the checkpoint's own when given (features matched to a dataset, dtype, checkpointing)."""
+    from delock.backends.lerobot.families import get_family
+
     family = get_family(backend)
-    cls = family.policy_class()
-    config = cls.config_class.from_pretrained(policy_path)
-    config.device = device or ("cuda" if torch.cuda.is_available() else "cpu")
-    return cls.from_pretrained(policy_path, config=config), family
+    config = config if config is not None else load_config(backend, policy_path)
+    config.device = str(device) if device is not None else ("cuda" if torch.cuda.is_available() else "cpu")
+    return family.policy_class().from_pretrained(policy_path, config=config), family
 
 
-def load_processors(policy, policy_path: str, dataset_stats: dict | None = None, tokenizer: str | None = None):
-    """The checkpoint's pre/post-processors (as lerobot-train loads them), with the dataset's stats
-    and, when given, a local tokenizer in place of the hub one."""
+def load_processors(policy, policy_path: str, dataset_stats: dict | None = None, tokenizer: str | None = None,
+                    rename_map: dict[str, str] | None = None):
+    """The checkpoint's pre/post-processors as lerobot-train loads them: the normaliser and
+    unnormaliser get the dataset's stats (renamed as the data are) *and* the policy's features and
+    norm map (a published preprocessor may list no features: with stats alone nothing would be
+    normalised), the rename step the map; a local tokenizer replaces the hub one when given."""
     from lerobot.policies.factory import make_pre_post_processors
+    from lerobot.processor import rename_stats
 
-    pre_over: dict = {"device_processor": {"device": policy.config.device}}
+    config = policy.config
+    norm = {"features": {**config.input_features, **config.output_features}, "norm_map": config.normalization_mapping}
+    unnorm = {"features": dict(config.output_features), "norm_map": config.normalization_mapping}
     if dataset_stats is not None:
-        pre_over["normalizer_processor"] = {"stats": dataset_stats}
+        stats = rename_stats(dataset_stats, rename_map or {})
+        norm["stats"] = unnorm["stats"] = stats
+    pre_over: dict = {"device_processor": {"device": str(config.device)}, "normalizer_processor": norm,
+                      "rename_observations_processor": {"rename_map": dict(rename_map or {})}}
     if tokenizer is not None:
         from transformers import AutoTokenizer
 
         pre_over["tokenizer_processor"] = {"tokenizer": AutoTokenizer.from_pretrained(tokenizer)}
-    post_over = {"unnormalizer_processor": {"stats": dataset_stats}} if dataset_stats is not None else {}
-    return make_pre_post_processors(policy.config, pretrained_path=policy_path, preprocessor_overrides=pre_over,
-                                    postprocessor_overrides=post_over)
+    return make_pre_post_processors(config, pretrained_path=policy_path, preprocessor_overrides=pre_over,
+                                    postprocessor_overrides={"unnormalizer_processor": unnorm})
+
+
+@contextlib.contextmanager
+def row_noise(model, batch: dict):
+    """While open, the policy's flow noise and flow times are those of the batch's rows in the
+    step's global batch (`data.ROW`): drawn by LeRobot's own samplers for all `GLOBAL_ROWS` rows
+    from the step's seed, then sliced, so a row's noise is the same on one process or several,
+    whole or in micro-batches. `model` is the flow model (`policy.model`), shadowed for the call."""
+    from delock.backends.lerobot.cpg import shadowed
+    from delock.backends.lerobot.data import GLOBAL_ROWS, NOISE_SEED, ROW
+
+    rows, seed, total = batch.pop(ROW), int(batch.pop(NOISE_SEED)), int(batch.pop(GLOBAL_ROWS))
+    sample_noise, sample_time = model.sample_noise, model.sample_time
+
+    def drawn(fn, *args):
+        with torch.random.fork_rng(devices=[]):  # the global RNG LeRobot draws from, forked and seeded
+            torch.manual_seed(seed + (fn is sample_time))
+            return fn(*args)
+
+    noise = lambda shape, device: drawn(sample_noise, (total, *shape[1:]), "cpu")[rows].to(device)  # noqa: E731
+    time = lambda bsize, device: drawn(sample_time, total, "cpu")[rows].to(device)  # noqa: E731
+    with shadowed(model, "sample_noise", noise), shadowed(model, "sample_time", time):
+        yield
 
 
 def lerobot_loss(model, batch: dict, generator: torch.Generator):
-    """LeRobot's own flow loss (`policy.forward(batch)`); its noise and flow times come from torch's
-    global RNG, seeded per step here so a step's loss depends on (seed, step) only."""
-    torch.manual_seed(generator.initial_seed())
-    loss, info = model(batch)
+    """LeRobot's own flow loss (`policy.forward(batch)`), its noise and flow times a function of
+    (seed, step, row) (`row_noise`). `model` may be DDP-wrapped."""
+    policy = getattr(model, "module", model)
+    batch = dict(batch)
+    with row_noise(policy.model, batch):
+        loss, info = model(batch)
     return loss, {"lerobot_loss": float(info["loss"])} if "loss" in info else {}
 
 
@@ -127,47 +224,81 @@ def export_merged(policy, out: Path, preprocessor, postprocessor, tokenizer: str
     return out
 
 
+def _negatives(tasks: list[str], fill: str | None) -> list[str]:
+    """The run's trained prompts (CPG's τ⁻): the dataset's task strings; `--train-prompt` only
+    names the frames that have none."""
+    named = [t for t in tasks if t.strip()]
+    if fill is not None and len(named) == len(tasks):
+        raise ValueError(f"every frame of the dataset has a task string ({named[:4]}…): --train-prompt only names "
+                         "frames that have none (training relabels nothing; CPG's τ⁻ are the dataset's tasks)")
+    if fill is None and len(named) < len(tasks):
+        raise ValueError("some frames of the dataset have an empty task string: pass --train-prompt to name them")
+    return sorted(set(named + ([fill] if fill is not None else [])))
+
+
 def run(cfg: LerobotPosttrainConfig) -> Path:
-    from delock.backends.lerobot.data import LeRobotBatches, dataset_tasks, open_dataset, suite_meta
+    from delock.backends.lerobot.data import LeRobotBatches, dataset_tasks, open_dataset, open_metadata, suite_meta
+    from delock.backends.lerobot.features import describe, match_features
+    from delock.backends.lerobot.families import get_family
+    from delock.backends.lerobot.memory import check_fits, estimate_for
     from delock.backends.lerobot.recipes import param_table, prepare
 
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     recipe = get_recipe(cfg.recipe)
-    policy, family = load_policy(cfg.backend, cfg.policy_path, cfg.device)
+    family = get_family(cfg.backend)
+    device = resolve_device(cfg.device)
+    # Everything that can be checked without weights is checked first: features, prompts, memory.
+    meta = open_metadata(cfg.dataset)
+    config = load_config(cfg.backend, cfg.policy_path)
+    match = match_features(config, meta.features, cfg.rename_map)
+    config.input_features, config.output_features = match.input_features, match.output_features
+    if family.memory_options:
+        config.dtype, config.gradient_checkpointing = cfg.resolved_dtype, cfg.resolved_checkpointing
+    negatives = _negatives(dataset_tasks(meta), cfg.train_prompt)
+    print(f"features of {cfg.dataset} → {cfg.policy_path}:\n{describe(match)}")
+    train_cfg = cfg.train_config(anchored=recipe.vision == "anchored")
+    estimate = estimate_for(cfg, config, recipe)
+    print(estimate.table())
+    if cfg.memory_check:
+        check_fits(estimate, device)
+
+    policy, family = load_policy(cfg.backend, cfg.policy_path, device, config)
     dataset = open_dataset(cfg.dataset, policy.config.chunk_size)
-    tasks = dataset_tasks(dataset)
-    if cfg.train_prompt is None and len(tasks) != 1:
-        raise ValueError(f"the dataset has {len(tasks)} tasks; pass --train-prompt (CPG's negative prompt)")
-    trained_prompt = cfg.train_prompt or tasks[0]
-    pre, post = load_processors(policy, cfg.policy_path, dataset.meta.stats, cfg.tokenizer)
+    pre, post = load_processors(policy, cfg.policy_path, meta.stats, cfg.tokenizer, match.rename_map)
     torch.manual_seed(cfg.seed)  # LoRA init draws from torch's global RNG
     policy, anchor = prepare(recipe, policy, family, cfg.anchor_projector)
     table, _ = param_table(policy, family, anchor)
     print(table)
-    train_cfg = TrainConfig(steps=cfg.steps, batch_size=cfg.batch_size, lr=cfg.lr, warmup_steps=cfg.warmup_steps,
-                            weight_decay=cfg.weight_decay, seed=cfg.seed, log_every=cfg.log_every,
-                            checkpoint_every=cfg.checkpoint_every, anchor_mode=cfg.anchor_mode,
-                            anchor_lambda=cfg.lam if recipe.vision == "anchored" else 0.0)
-    data = LeRobotBatches(dataset, pre, task_override=cfg.train_prompt)
+    data = LeRobotBatches(dataset, pre, num_workers=cfg.num_workers, fill_task=cfg.train_prompt,
+                          pin_memory=device.type == "cuda")
     run_dir = Path(cfg.out)
-    policy = train(policy, data, train_cfg, run_dir, anchor=anchor, loss_fn=lerobot_loss, progress=False)
+    bf16 = policy.config.dtype == "bfloat16" if family.memory_options else False
+    policy = train(policy, data, train_cfg, run_dir, anchor=anchor, loss_fn=lerobot_loss, progress=False,
+                   cpu=device.type == "cpu", find_unused_parameters=True,
+                   autocast_dtype=torch.bfloat16 if bf16 else None)
+    if not PartialState().is_main_process:
+        return run_dir
     (run_dir / "param_groups.txt").write_text(table + "\n")
     policy.eval()
     if recipe.adapter == "lora":
         save_tensors(run_dir / "adapters.safetensors", trained_state_dict(policy))
     export_merged(policy, run_dir / "model", pre, post, cfg.tokenizer)
-    meta = {"backend": cfg.backend, "policy_path": str(cfg.policy_path), "dataset": str(cfg.dataset),
-            "recipe": recipe.name, "trained_prompt": trained_prompt, "negative_prompts": [trained_prompt],
-            "cpg": recipe.cpg, "lora_groups": {"vlm": [family.vlm_lora, 16, 16.0],
-                                              "action_expert": [family.expert_lora, 32, 32.0]},
-            "vision": list(family.vision) + (list(family.projector) if cfg.anchor_projector else []),
-            "train": dataclasses.asdict(train_cfg), "config": {k: str(v) for k, v in dataclasses.asdict(cfg).items()}}
+    meta_out = {"backend": cfg.backend, "policy_path": str(cfg.policy_path), "dataset": str(cfg.dataset),
+                "recipe": recipe.name, "trained_prompts": negatives, "negative_prompts": negatives,
+                "cpg": recipe.cpg, "cameras": match.cameras, "rename_map": match.rename_map,
+                "padded_cameras": list(match.padded_cameras),
+                "lora_groups": {"vlm": [family.vlm_lora, 16, 16.0], "action_expert": [family.expert_lora, 32, 32.0]},
+                "vision": list(family.vision) + (list(family.projector) if cfg.anchor_projector else []),
+                "memory_estimate": estimate.as_dict(),
+                "train": dataclasses.asdict(train_cfg), "config": {k: str(v) for k, v in dataclasses.asdict(cfg).items()}}
+    if len(negatives) == 1:
+        meta_out["trained_prompt"] = negatives[0]
     suite = suite_meta(dataset.root)  # the embedded suite's task and action space, for `delock eval`
     if suite.get("task"):
-        meta.update(suite=suite["suite"], task=suite["task"], action_repr=suite["action_repr"])
+        meta_out.update(suite=suite["suite"], task=suite["task"], action_repr=suite["action_repr"])
     if anchor is not None:
-        meta["vision_drift"] = anchor.stats()["total"]
-    atomic_write_json(run_dir / "metadata.json", meta)
+        meta_out["vision_drift"] = anchor.stats()["total"]
+    atomic_write_json(run_dir / "metadata.json", meta_out)
     print(f"saved {run_dir / 'model'}")
     return run_dir

@@ -6,12 +6,19 @@ expert's attention + FFN Linear layers get r16/α16 and r32/α32; the small proj
 trainable; the vision tower is trainable, frozen or anchored as the recipe says. The anchor is
 delock's `DriftAnchor` on the vision tower (plus the projector with `anchor_projector`); the
 trainer gives anchored parameters weight decay 0.
+
+Under LoRA every trained parameter is fp32 whatever the model's dtype: peft creates adapters in
+their base layer's dtype, and in bf16 an AdamW update of lr 2.5e-5 on a weight of ~1e-2 rounds
+away (bf16 keeps 8 bits of mantissa). LeRobot's bf16 mode already keeps the vision path fp32;
+the adapters and trained projections are cast here, and the loss runs under autocast.
+A full fine-tune (`sft`) trains the weights in the model's dtype, as lerobot-train does.
 """
 
 from __future__ import annotations
 
 from collections import OrderedDict
 
+import torch
 from torch import nn
 
 from delock.anchor import DriftAnchor, is_lora_name, name_matcher, plain_key, preview_names
@@ -44,6 +51,7 @@ def prepare(recipe: Recipe, policy: nn.Module, family: Family, anchor_projector:
     if recipe.adapter == "lora":
         trainable = family.projections + (vision if recipe.vision != "frozen" else ())
         policy = apply_lora(policy, paper_lora_setup(family.vlm_lora, family.expert_lora, trainable=trainable))
+        upcast_trainable(policy)
     else:
         frozen = name_matcher(vision)
         for name, p in policy.named_parameters():
@@ -51,6 +59,16 @@ def prepare(recipe: Recipe, policy: nn.Module, family: Family, anchor_projector:
     anchor = DriftAnchor(policy, include=list(vision)) if recipe.vision == "anchored" else None
     policy.train()
     return policy, anchor
+
+
+def upcast_trainable(policy: nn.Module) -> int:
+    """Cast every trainable floating-point parameter to fp32 in place; returns how many were cast."""
+    cast = 0
+    for p in policy.parameters():
+        if p.requires_grad and p.is_floating_point() and p.dtype != torch.float32:
+            p.data = p.data.float()
+            cast += 1
+    return cast
 
 
 def part_of(name: str, family: Family) -> str:

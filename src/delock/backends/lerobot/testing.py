@@ -98,15 +98,32 @@ def tiny_features(state_dim: int = 3, action_dim: int = 3, cameras: tuple[str, .
     return inputs, outputs
 
 
-def tiny_config(kind: str = "pi05", chunk_size: int = 10, plugin: dict | None = None, **features):
-    """A PI05Config / PI0Config / DelockPI05Config for the tiny model (CPU, fp32, short prompts, small
-    padded dims); `plugin` holds the delock_pi05 fields (guidance_scale, negative_prompt, tokenizer_name)."""
+def base_features(backend: str) -> tuple[dict, dict]:
+    """The input/output features a published base checkpoint declares (`features.BASE_CHECKPOINTS`:
+    pi05_base's three OpenPI cameras at 224², 32-d state and action)."""
+    from lerobot.configs.types import FeatureType, PolicyFeature
+
+    from delock.backends.lerobot.features import BASE_CHECKPOINTS
+
+    base = BASE_CHECKPOINTS[backend]
+    inputs = {c: PolicyFeature(type=FeatureType.VISUAL, shape=(3, 224, 224)) for c in base.cameras}
+    inputs["observation.state"] = PolicyFeature(type=FeatureType.STATE, shape=(base.state_dim,))
+    return inputs, {"action": PolicyFeature(type=FeatureType.ACTION, shape=(base.action_dim,))}
+
+
+def tiny_config(kind: str = "pi05", chunk_size: int = 10, plugin: dict | None = None, base: bool = False,
+                dtype: str = "float32", **features):
+    """A PI05Config / PI0Config / DelockPI05Config for the tiny model (CPU, short prompts, small
+    padded dims); `plugin` holds the delock_pi05 fields (guidance_scale, negative_prompt, tokenizer_name).
+    `base`: the features and padded sizes of the published base checkpoint (pi0 / pi0.5), in place
+    of the embedded suite's."""
     if plugin and kind != "delock_pi05":
         raise ValueError("plugin fields apply to kind 'delock_pi05' only")
     plugin = plugin or {}
-    inputs, outputs = tiny_features(**features)
-    common = dict(chunk_size=chunk_size, n_action_steps=chunk_size, max_state_dim=8, max_action_dim=8,
-                  image_resolution=(TINY_IMAGE, TINY_IMAGE), tokenizer_max_length=48, dtype="float32",
+    inputs, outputs = base_features(f"lerobot-{kind}") if base else tiny_features(**features)
+    padded = 32 if base else 8
+    common = dict(chunk_size=chunk_size, n_action_steps=chunk_size, max_state_dim=padded, max_action_dim=padded,
+                  image_resolution=(TINY_IMAGE, TINY_IMAGE), tokenizer_max_length=48, dtype=dtype,
                   device="cpu", input_features=inputs, output_features=outputs)
     if kind == "pi05":
         from lerobot.policies.pi05.configuration_pi05 import PI05Config
@@ -197,16 +214,29 @@ def tiny_processors(policy, dataset_stats: dict | None = None):
 
 
 def save_tiny_checkpoint(out: str | Path, kind: str = "pi05", seed: int = 0, dataset_stats: dict | None = None,
-                         **kwargs) -> Path:
+                         base: bool = False, **kwargs) -> Path:
     """Write a tiny policy as `lerobot-train` writes one (config.json, model.safetensors, processor
     JSON) plus the local tokenizer in tokenizer/, as a `--policy-path` for the CLI. Load it back
-    inside `tiny_lerobot()`, with `--tokenizer <out>/tokenizer`."""
+    inside `tiny_lerobot()`, with `--tokenizer <out>/tokenizer`.
+
+    `base=True` writes what a published base checkpoint carries (pi05_base, pi0_base): its camera
+    names, 32-d state and action, fp32 weights, and its processor JSON's quirk: the normaliser and
+    unnormaliser list no features (`"features": {}`), so stats alone normalise nothing."""
+    import json
+
     out = Path(out)
-    policy = tiny_policy(kind, seed=seed, **kwargs)
+    policy = tiny_policy(kind, seed=seed, base=base, **kwargs)
     policy.save_pretrained(out)
     pre, post = tiny_processors(policy, dataset_stats)
     pre.save_pretrained(out)
     post.save_pretrained(out)
+    if base:
+        for path in out.glob("policy_*processor.json"):
+            pipeline = json.loads(path.read_text())
+            for step in pipeline["steps"]:
+                if step.get("registry_name") in ("normalizer_processor", "unnormalizer_processor"):
+                    step["config"]["features"] = {}
+            path.write_text(json.dumps(pipeline, indent=2))
     tiny_tokenizer().save_pretrained(out / "tokenizer")
     return out
 
