@@ -258,3 +258,17 @@ def test_fp64_params_keep_an_fp64_snapshot(model):
         assert p.grad.dtype == torch.float64 and torch.equal(p.grad, 2 * 0.5 * (p.detach() - s))
     anchor.decoupled_step(0.5, 1.0)
     assert all(p.dtype == torch.float64 for p in anchor.params)
+
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a second device (CUDA)")
+def test_the_reference_follows_a_model_moved_after_the_anchor_was_built(model):
+    # accelerate moves each rank's model to its own device after the anchor exists (LeRobot's
+    # plugin snapshots at get_optim_params, before accelerator.prepare); θ_pre must follow it.
+    anchor = DriftAnchor(model, include="vision.*")
+    perturb(anchor.params)
+    expected = anchor.penalty().item()
+    model.cuda()  # the parameters stay the same objects, their data moves
+    penalty = anchor.penalty()  # before: θ − θ_pre across two devices
+    assert penalty.device.type == "cuda" and all(s.device.type == "cuda" for s in anchor.snapshots)
+    assert penalty.item() == pytest.approx(expected, rel=1e-5)

@@ -155,13 +155,21 @@ class DriftAnchor:
     def __repr__(self) -> str:
         return f"DriftAnchor({len(self.names)} tensors, {self.numel:,} parameters, weight={self.weight:g})"
 
+    def follow(self) -> None:
+        """Move θ_pre to wherever its parameter now lives: a model moved after the anchor was built
+        (`accelerator.prepare`, `.to(device)` on each rank) keeps its anchor on the same device."""
+        if any(s.device != p.device for p, s in zip(self.params, self.snapshots)):
+            self.snapshots = tuple(s.to(p.device) for p, s in zip(self.params, self.snapshots))
+
     def penalty(self) -> Tensor:
         """weight · Σ‖θ − θ_pre‖² (fp32 scalar, differentiable w.r.t. the anchored parameters)."""
+        self.follow()
         return self.weight * squared_drift(self.params, self.snapshots)
 
     @torch.no_grad()
     def decoupled_step(self, lr: float, strength: float) -> None:
         """θ ← θ − lr·strength·(θ − θ_pre); call after optimizer.step(). Shrinks the drift by 1 − lr·strength."""
+        self.follow()
         c = float(lr) * float(strength)
         if not (0.0 <= c <= 1.0):
             raise ValueError(f"lr·strength must lie in [0, 1] (beyond 1 overshoots θ_pre), got {c}")
@@ -181,6 +189,7 @@ class DriftAnchor:
         Each entry holds drift ‖θ−θ_pre‖, relative ‖θ−θ_pre‖/‖θ_pre‖ and drift_sq ‖θ−θ_pre‖²;
         a group is the first `depth` dotted components of the names ("vision").
         """
+        self.follow()
         drift_sq = self._per_tensor(_sq_norms(torch._foreach_sub(list(self.params), list(self.snapshots))))
         groups: dict[str, list[str]] = {}
         for n in self.names:

@@ -7,8 +7,8 @@ recipe applied (LoRA injected, trainables cast), so the first four terms are exa
 of the tensors the run will hold: gradients and AdamW's two moments per trainable parameter,
 the anchor's fp32 snapshot of θ_v plus the fp32 difference its penalty keeps until backward.
 Activations are measured: one training forward on meta tensors at 1 and 2 rows per process,
-counting the distinct storages autograd saves for backward (parameters excluded); the
-difference is the per-sample cost, the rest a constant. The forward runs without autocast (the
+counting the distinct storages autograd saves for backward (parameters excluded) at 2 and 4
+rows per process; the slope is the per-sample cost, the intercept a constant. The forward runs without autocast (the
 fp32 vision path saves fp32 activations), so under the trainer's bf16 autocast it is an upper bound. With gradient checkpointing the saved
 tensors are the checkpoints' inputs, and backward recomputes one layer at a time: that layer's
 share (the unchecked per-sample activations over the VLM's depth) is added as "recompute".
@@ -111,6 +111,18 @@ def saved_activation_bytes(policy, family, rows: int, device: str = "meta") -> i
     return sum(saved.values())
 
 
+# Rows per measured forward: the cost is linear in the rows from 2 on (at 1 row some
+# broadcasts save a smaller tensor, so a line through 1 and 2 would undercount).
+SIZES = (2, 4)
+
+
+def _line(saved: list[int]) -> tuple[int, int]:
+    """(per row, fixed) of the line through the bytes saved at SIZES rows."""
+    (a, sa), (b, sb) = zip(SIZES, saved)
+    per_row = (sb - sa) // (b - a)
+    return per_row, max(sa - a * per_row, 0)
+
+
 def _depth(policy) -> int:
     cfg = policy.config
     if hasattr(cfg, "num_vlm_layers"):
@@ -132,16 +144,15 @@ def estimate(family, config, recipe, micro_batch: int, anchor_projector: bool = 
     if checkpointing:
         policy.model.gradient_checkpointing_disable()
     try:
-        plain = [saved_activation_bytes(policy, family, r) for r in (1, 2)]
+        plain = [saved_activation_bytes(policy, family, r) for r in SIZES]
     except NotImplementedError:  # an op with a data-dependent shape (SmolVLA's nonzero) has no meta kernel
         plain = None
     measured = plain is not None
-    per_sample, fixed = (plain[1] - plain[0], 2 * plain[0] - plain[1]) if measured else (0, 0)
+    per_sample, fixed = _line(plain) if measured else (0, 0)
     if checkpointing and measured:
         policy.model.gradient_checkpointing_enable()
-        ckpt = [saved_activation_bytes(policy, family, r) for r in (1, 2)]
-        recompute = per_sample // _depth(policy)
-        per_sample, fixed = ckpt[1] - ckpt[0] + recompute, 2 * ckpt[0] - ckpt[1]
+        ckpt = _line([saved_activation_bytes(policy, family, r) for r in SIZES])
+        per_sample, fixed = ckpt[0] + per_sample // _depth(policy), ckpt[1]
     policy, _ = _prepared(prepare, recipe, policy, family, anchor_projector)
     trainable = [p for p in policy.parameters() if p.requires_grad]
     anchored = 0
