@@ -289,8 +289,13 @@ def test_the_base_architecture_fits_one_80gb_card_at_the_defaults(capsys):
     assert 15 < total < 80, out  # GiB
     from delock.backends.lerobot.memory import MemoryConfig, run
 
-    fp32 = run(MemoryConfig(batch_size=8, dtype="float32", gradient_checkpointing=False))
+    fp32 = run(MemoryConfig(batch_size=8, dtype="float32", gradient_checkpointing="off"))
     assert fp32.total > 80 * GIB  # the old default: fp32, no checkpointing, batch 8
+    from delock.backends.lerobot.memory import check_fits
+
+    with pytest.raises(MemoryError, match=r"exceeds cuda:0's 79.2 GiB: use --dtype bfloat16, --gradient-checkpointing"):
+        check_fits(fp32, torch.device("cuda:0"), capacity=int(79.2 * GIB))  # an H100's usable memory
+    check_fits(dataclasses.replace(fp32, micro_batch=1), torch.device("cuda:0"), capacity=int(79.2 * GIB))
 
 
 def test_two_processes_train_what_one_process_trains(posttrained, tmp_path):

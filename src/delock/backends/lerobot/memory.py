@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import copy
 from dataclasses import asdict, dataclass
+from typing import Literal
 
 import torch
 
@@ -187,11 +188,12 @@ def estimate_for(cfg, config, recipe) -> MemoryEstimate:
     return estimate(get_family(cfg.backend), config, recipe, micro, cfg.anchor_projector)
 
 
-def check_fits(estimate: MemoryEstimate, device: torch.device) -> None:
-    """Refuse, before loading, a run whose estimate exceeds the memory of this process's GPU."""
-    if device.type != "cuda":
+def check_fits(estimate: MemoryEstimate, device: torch.device, capacity: int | None = None) -> None:
+    """Refuse, before loading, a run whose estimate exceeds the memory of this process's GPU
+    (`capacity` in bytes; default: the device's total memory; a CPU is not checked)."""
+    if device.type != "cuda" and capacity is None:
         return
-    total = torch.cuda.get_device_properties(device).total_memory
+    total = capacity if capacity is not None else torch.cuda.get_device_properties(device).total_memory
     if estimate.total > total:
         raise MemoryError(f"the estimated peak, {estimate.total / GIB:.1f} GiB, exceeds {device}'s "
                           f"{total / GIB:.1f} GiB: use --dtype bfloat16, --gradient-checkpointing, a smaller "
@@ -209,8 +211,8 @@ class MemoryConfig:
     batch_size: int = 32               # the global batch
     micro_batch_size: int = 0          # 0: the whole share of each process
     processes: int = 1
-    dtype: str | None = None           # None: the posttrain default (bfloat16 on pi0 / pi0.5)
-    gradient_checkpointing: bool | None = None
+    dtype: Literal["auto", "float32", "bfloat16"] = "auto"    # as `delock lerobot posttrain --dtype`
+    gradient_checkpointing: Literal["auto", "on", "off"] = "auto"
     anchor_projector: bool = False
 
     def __post_init__(self) -> None:
@@ -240,15 +242,15 @@ def base_config(backend: str):
 def run(cfg: MemoryConfig) -> MemoryEstimate:
     from delock.backends.lerobot import require_lerobot
     from delock.backends.lerobot.families import get_family
-    from delock.backends.lerobot.posttrain import load_config
+    from delock.backends.lerobot.posttrain import load_config, resolve_checkpointing, resolve_dtype
     from delock.recipes import get_recipe
 
     require_lerobot()
     family = get_family(cfg.backend)
     config = load_config(cfg.backend, cfg.policy_path) if cfg.policy_path else base_config(cfg.backend)
     if family.memory_options:
-        config.dtype = cfg.dtype or "bfloat16"
-        config.gradient_checkpointing = True if cfg.gradient_checkpointing is None else cfg.gradient_checkpointing
+        config.dtype = resolve_dtype(family, cfg.dtype)
+        config.gradient_checkpointing = resolve_checkpointing(family, cfg.gradient_checkpointing)
     micro = cfg.micro_batch_size or cfg.batch_size // cfg.processes
     result = estimate(family, config, get_recipe(cfg.recipe), micro, cfg.anchor_projector)
     source = cfg.policy_path or f"{cfg.backend}'s base architecture"

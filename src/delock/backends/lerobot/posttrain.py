@@ -49,9 +49,9 @@ class LerobotPosttrainConfig:
     # dataset key → policy key, e.g. observation.images.front observation.images.base_0_rgb
     rename_map: dict[str, str] = field(default_factory=dict)
     device: Literal["cuda", "cpu"] = "cuda"  # cuda: this process's GPU (an error if CUDA is not usable)
-    # None: bfloat16 on pi0 / pi0.5 (vision path, adapters, trained projections and anchor stay fp32), float32 on SmolVLA
-    dtype: Literal["float32", "bfloat16"] | None = None
-    gradient_checkpointing: bool | None = None  # None: on for pi0 / pi0.5 (SmolVLA's config has no such option)
+    # auto: bfloat16 on pi0 / pi0.5 (vision path, adapters, trained projections and anchor stay fp32), float32 on SmolVLA
+    dtype: Literal["auto", "float32", "bfloat16"] = "auto"
+    gradient_checkpointing: Literal["auto", "on", "off"] = "auto"  # auto: on for pi0 / pi0.5 (SmolVLA has no such option)
     steps: int = 1000
     lr: float = 2.5e-5                 # LeRobot's pi0.5 peak LR
     batch_size: int = 32               # the global batch (all processes together), the paper's
@@ -77,7 +77,7 @@ class LerobotPosttrainConfig:
         if self.backend not in FAMILIES:
             raise ValueError(f"unknown LeRobot backend {self.backend!r}; choose from {sorted(FAMILIES)}")
         family = FAMILIES[self.backend]
-        if not family.memory_options and (self.dtype == "bfloat16" or self.gradient_checkpointing):
+        if not family.memory_options and (self.dtype == "bfloat16" or self.gradient_checkpointing == "on"):
             raise ValueError(f"{self.backend}'s LeRobot config has no dtype / gradient_checkpointing option; "
                              "leave --dtype and --gradient-checkpointing unset")
         if self.lam < 0:
@@ -90,19 +90,29 @@ class LerobotPosttrainConfig:
     def resolved_dtype(self) -> str:
         from delock.backends.lerobot.families import FAMILIES
 
-        return self.dtype or ("bfloat16" if FAMILIES[self.backend].memory_options else "float32")
+        return resolve_dtype(FAMILIES[self.backend], self.dtype)
 
     @property
     def resolved_checkpointing(self) -> bool:
         from delock.backends.lerobot.families import FAMILIES
 
-        return FAMILIES[self.backend].memory_options if self.gradient_checkpointing is None else self.gradient_checkpointing
+        return resolve_checkpointing(FAMILIES[self.backend], self.gradient_checkpointing)
 
     def train_config(self, anchored: bool = True) -> TrainConfig:
         return TrainConfig(steps=self.steps, batch_size=self.batch_size, lr=self.lr, warmup_steps=self.warmup_steps,
                            weight_decay=self.weight_decay, seed=self.seed, log_every=self.log_every,
                            checkpoint_every=self.checkpoint_every, anchor_mode=self.anchor_mode,
                            anchor_lambda=self.lam if anchored else 0.0, micro_batch_size=self.micro_batch_size)
+
+
+def resolve_dtype(family, dtype: str) -> str:
+    """'auto' → bfloat16 where the family's config has a dtype (pi0 / pi0.5), else float32."""
+    return ("bfloat16" if family.memory_options else "float32") if dtype == "auto" else dtype
+
+
+def resolve_checkpointing(family, checkpointing: str) -> bool:
+    """'auto' → on where the family's config has the option (pi0 / pi0.5)."""
+    return family.memory_options if checkpointing == "auto" else checkpointing == "on"
 
 
 def resolve_device(device: str) -> torch.device:
