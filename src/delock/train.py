@@ -158,6 +158,7 @@ def train(
     cpu: bool | None = None,
     find_unused_parameters: bool = False,
     autocast_dtype: torch.dtype | None = None,
+    save_checkpoints: bool = True,
 ) -> nn.Module:
     """Train `model` in place for cfg.steps steps and return it.
 
@@ -168,7 +169,8 @@ def train(
     (default: CUDA when there is one); `find_unused_parameters` tells DDP that some trainable
     parameters get no gradient (LeRobot's last VLM layer feeds nothing the loss sees);
     `autocast_dtype` runs the loss under torch.autocast (bf16 models, as lerobot-train does); the
-    anchor's penalty always runs outside it, in fp32.
+    anchor's penalty always runs outside it, in fp32. `save_checkpoints=False` writes no
+    checkpoint (timing benchmarks of multi-GB models).
     """
     from accelerate import Accelerator
     from accelerate.utils import DistributedDataParallelKwargs
@@ -277,7 +279,7 @@ def train(
                     log.write(json.dumps(row) + "\n")
                     log.flush()
                 bar.set_postfix(loss=f"{row['loss']:.4f}")
-            if main and (done % cfg.checkpoint_every == 0 or done == cfg.steps):
+            if main and save_checkpoints and (done % cfg.checkpoint_every == 0 or done == cfg.steps):
                 _save_checkpoint(run_dir, accelerator.unwrap_model(model), optimizer, scheduler, done, cfg,
                                  extra_parameters)
     bar.close()
