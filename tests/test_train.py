@@ -1,5 +1,6 @@
 """The trainer: resume reproduces the uninterrupted run, the anchor acts, bad setups fail."""
 
+import dataclasses
 import json
 import os
 import subprocess
@@ -148,3 +149,35 @@ def test_resume_refuses_a_different_config(tmp_path):
     with pytest.raises(CheckpointError, match="different training config"):
         train(fresh_model(), data, TrainConfig(steps=4, batch_size=2, checkpoint_every=1), tmp_path / "r", progress=False)
     assert json.loads((tmp_path / "r" / "checkpoint" / "state.json").read_text())["step"] == 2
+
+
+def test_a_checkpoint_written_before_micro_batches_existed_resumes(tmp_path):
+    # state.json of older runs has no micro_batch_size: it resumes at the default (no accumulation)
+    cfg = TrainConfig(steps=4, batch_size=2, log_every=1, checkpoint_every=2)
+    data = SyntheticBatches(fresh_model().cfg)
+    train(fresh_model(), data, cfg, tmp_path / "r", stop_after=2, progress=False)
+    state_path = tmp_path / "r" / "checkpoint" / "state.json"
+    state = json.loads(state_path.read_text())
+    del state["config"]["micro_batch_size"]
+    state_path.write_text(json.dumps(state))
+    train(fresh_model(), data, cfg, tmp_path / "r", progress=False)
+    assert [r["step"] for r in read_metrics(tmp_path / "r")] == [1, 2, 3, 4]
+
+
+def test_micro_batches_accumulate_to_the_whole_batch(tmp_path):
+    # a noise-free loss: 4 micro-batches of 2 rows give the gradient of the batch of 8
+    import ddp_train
+
+    cfg = dataclasses.replace(ddp_train.CONFIG, checkpoint_every=6)
+    ends = {}
+    for micro in (0, 2):
+        torch.manual_seed(0)
+        model = ddp_train.Regressor()
+        train(model, ddp_train.Batches(), dataclasses.replace(cfg, micro_batch_size=micro), tmp_path / str(micro),
+              loss_fn=ddp_train.mse, progress=False)
+        ends[micro] = (model.state_dict(), [r["loss"] for r in read_metrics(tmp_path / str(micro))])
+    for name, value in ends[0][0].items():
+        assert torch.allclose(value, ends[2][0][name], atol=1e-6), name
+    assert ends[2][1] == pytest.approx(ends[0][1], rel=1e-6)
+    with pytest.raises(ValueError, match="micro_batch_size must be 0 or divide batch_size 8"):
+        dataclasses.replace(cfg, micro_batch_size=3)

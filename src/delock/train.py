@@ -27,7 +27,7 @@ import math
 import shutil
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass
+from dataclasses import MISSING, asdict, dataclass, fields
 from pathlib import Path
 from typing import Literal, Protocol
 
@@ -203,7 +203,7 @@ def train(
     ckpt = _checkpoint_dir(run_dir) if resume else None
     if ckpt is not None:
         state = read_json(ckpt / "state.json")
-        if state.get("config") != asdict(cfg):
+        if _with_defaults(state.get("config") or {}) != asdict(cfg):
             raise CheckpointError(f"{ckpt} was written with a different training config; use a new run directory")
         load_into(model, load_tensors(ckpt / "model.safetensors"), source=str(ckpt))
         extra = load_tensors(ckpt / "extra.safetensors") if extra_parameters else {}
@@ -284,6 +284,13 @@ def train(
                                  extra_parameters)
     bar.close()
     return accelerator.unwrap_model(model)
+
+
+def _with_defaults(saved: dict) -> dict:
+    """A checkpoint's training config with the fields added since it was written at their defaults
+    (a run checkpointed before `micro_batch_size` existed resumes as it would have run)."""
+    defaults = {f.name: f.default for f in fields(TrainConfig) if f.default is not MISSING}
+    return {**defaults, **saved}
 
 
 def _truncate_metrics(path: Path, upto_step: int) -> None:

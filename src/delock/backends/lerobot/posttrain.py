@@ -258,6 +258,8 @@ def run(cfg: LerobotPosttrainConfig) -> Path:
     recipe = get_recipe(cfg.recipe)
     family = get_family(cfg.backend)
     device = resolve_device(cfg.device)
+    main = PartialState().is_main_process
+    say = print if main else (lambda *_: None)  # one log, not one per process
     # Everything that can be checked without weights is checked first: features, prompts, memory.
     meta = open_metadata(cfg.dataset)
     config = load_config(cfg.backend, cfg.policy_path)
@@ -266,10 +268,10 @@ def run(cfg: LerobotPosttrainConfig) -> Path:
     if family.memory_options:
         config.dtype, config.gradient_checkpointing = cfg.resolved_dtype, cfg.resolved_checkpointing
     negatives = _negatives(dataset_tasks(meta), cfg.train_prompt)
-    print(f"features of {cfg.dataset} → {cfg.policy_path}:\n{describe(match)}")
+    say(f"features of {cfg.dataset} → {cfg.policy_path}:\n{describe(match)}")
     train_cfg = cfg.train_config(anchored=recipe.vision == "anchored")
     estimate = estimate_for(cfg, config, recipe)
-    print(estimate.table())
+    say(estimate.table())
     if cfg.memory_check:
         check_fits(estimate, device)
 
@@ -279,7 +281,7 @@ def run(cfg: LerobotPosttrainConfig) -> Path:
     torch.manual_seed(cfg.seed)  # LoRA init draws from torch's global RNG
     policy, anchor = prepare(recipe, policy, family, cfg.anchor_projector)
     table, _ = param_table(policy, family, anchor)
-    print(table)
+    say(table)
     data = LeRobotBatches(dataset, pre, num_workers=cfg.num_workers, fill_task=cfg.train_prompt,
                           pin_memory=device.type == "cuda")
     run_dir = Path(cfg.out)
@@ -287,7 +289,7 @@ def run(cfg: LerobotPosttrainConfig) -> Path:
     policy = train(policy, data, train_cfg, run_dir, anchor=anchor, loss_fn=lerobot_loss, progress=False,
                    cpu=device.type == "cpu", find_unused_parameters=True,
                    autocast_dtype=torch.bfloat16 if bf16 else None)
-    if not PartialState().is_main_process:
+    if not main:
         return run_dir
     (run_dir / "param_groups.txt").write_text(table + "\n")
     policy.eval()
