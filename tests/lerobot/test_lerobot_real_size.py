@@ -326,3 +326,31 @@ def test_two_processes_train_what_one_process_trains(posttrained, tmp_path):
     assert [r["anchor_penalty"] for r in two] == pytest.approx([r["anchor_penalty"] for r in one], rel=1e-4, abs=1e-12)
     assert one[1]["loss"] != one[2]["loss"]  # the steps differ: the comparison is not vacuous
     assert (tmp_path / "two" / "model" / "model.safetensors").exists()
+
+
+def test_each_process_loads_only_its_share_and_workers_load_the_same_rows(posttrained):
+    from delock.backends.lerobot.data import LeRobotBatches, open_dataset
+
+    root, _ = posttrained
+    dataset = open_dataset(root / "ds", chunk_size=4)
+
+    class Counting(torch.utils.data.Dataset):
+        def __init__(self):
+            self.seen = []
+
+        def __len__(self):
+            return len(dataset)
+
+        def __getitem__(self, i):
+            self.seen.append(i)
+            return dataset[i]
+
+    counted = Counting()
+    source = LeRobotBatches(counted, lambda raw: dict(raw))
+    rows = source.indices(3, 8, 0)
+    second = source.shard(3, 8, 0, 1, 2)
+    assert counted.seen == rows[4:].tolist()  # before: every process loaded all 8 rows
+    assert torch.equal(second["index"], torch.as_tensor(rows[4:]))
+    ahead = LeRobotBatches(dataset, lambda raw: dict(raw), num_workers=1)
+    for step in (3, 4, 3):  # in order (prefetched), then a jump back (a new stream)
+        assert torch.equal(ahead.shard(step, 8, 0, 1, 2)["index"], source.shard(step, 8, 0, 1, 2)["index"])
