@@ -20,6 +20,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "diagnose": ("delock.diagnostics:DiagnoseConfig:run", "per-phase (reach/grasp/carry) direction cosine against the expert"),
     "eval": ("delock.evaluate:EvalRunConfig:run", "evaluate a post-trained run on the test seeds"),
     "quality": ("delock.evaluate:QualityConfig:quality", "the generalist on every prompt of every task (the quality bar)"),
+    "generalize": ("delock.generalize:GeneralizeConfig:run",
+                   "grounding beyond the benchmark's scenes: every attribute, every value pair, confusion matrices"),
     "serve": ("delock.serve.server:ServeConfig:run", "serve a checkpoint to OpenPI clients (websocket, CPG server-side)"),
     "reproduce": ("delock.reproduce:ReproduceConfig:run", "every recipe on every task: tables, results.json, figures"),
     "data generate": ("delock.data:GenerateConfig:run", "write expert demos: --task T2 --episodes 100, or --pretrain N"),

@@ -126,18 +126,23 @@ def model_policy(model: FlowVLA, guidance: GuidanceConfig, flow_steps: int = 10,
     return act
 
 
-def run_condition(policy: ChunkPolicy, task: str, condition, suite_config, cfg: EvalConfig,
-                  guidance_scale: float = 1.0, keep_trajectories: bool = False,
-                  observer: RolloutObserver | None = None) -> ConditionResult:
-    """Roll out `cfg.trials` episodes of one (task, condition) in one vectorized env; `observer`
-    sees the env after reset and after every step (rows still running marked live)."""
-    from delock.suites.registry import make_env
+@dataclass(frozen=True)
+class Rollout:
+    """What each episode of a batched rollout ended with."""
 
-    seeds = cfg.seeds()
-    env = make_env(task, len(seeds), suite_config)  # the suite the config belongs to (tabletop, libero)
-    obs = env.reset(seeds, condition=condition)
+    success: np.ndarray                 # (n,) bool
+    locked_in: np.ndarray               # (n,) bool
+    acted_on: list[str | None]          # the env's label of what was grasped (or placed on), per episode
+    steps: np.ndarray                   # (n,) int
+    trajectories: list[list[list[float]]]
+
+
+def roll_out(policy: ChunkPolicy, env, obs: dict, cfg: EvalConfig, keep_trajectories: bool = False,
+             observer: RolloutObserver | None = None) -> Rollout:
+    """Run every episode of a reset env to its end, replanning every `cfg.execute_steps` actions;
+    `observer` sees the env after reset and after every step (rows still running marked live)."""
     prompts = list(env.prompts)
-    n = len(seeds)
+    n = len(prompts)
     done = np.zeros(n, dtype=bool)
     if observer is not None:
         observer(env, ~done)
@@ -167,17 +172,31 @@ def run_condition(policy: ChunkPolicy, task: str, condition, suite_config, cfg: 
             step += 1
             if done.all():
                 break
+    return Rollout(success, locked, acted_on, steps_taken, trajectories)
+
+
+def run_condition(policy: ChunkPolicy, task: str, condition, suite_config, cfg: EvalConfig,
+                  guidance_scale: float = 1.0, keep_trajectories: bool = False,
+                  observer: RolloutObserver | None = None) -> ConditionResult:
+    """Roll out `cfg.trials` episodes of one (task, condition) in one vectorized env; `observer`
+    sees the env after reset and after every step (rows still running marked live)."""
+    from delock.suites.registry import make_env
+
+    seeds = cfg.seeds()
+    env = make_env(task, len(seeds), suite_config)  # the suite the config belongs to (tabletop, libero)
+    obs = env.reset(seeds, condition=condition)
+    out = roll_out(policy, env, obs, cfg, keep_trajectories, observer)
     if hasattr(env, "close"):  # LIBERO: stop the simulator processes
         env.close()
-    counts = Counter(a or "nothing" for a in acted_on)
+    counts = Counter(a or "nothing" for a in out.acted_on)
     per_trial = [
-        {"seed": s, "success": bool(success[i]), "locked_in": bool(locked[i]), "acted_on": acted_on[i],
-         "steps": int(steps_taken[i]), **({"actions": trajectories[i]} if keep_trajectories else {})}
+        {"seed": s, "success": bool(out.success[i]), "locked_in": bool(out.locked_in[i]), "acted_on": out.acted_on[i],
+         "steps": int(out.steps[i]), **({"actions": out.trajectories[i]} if keep_trajectories else {})}
         for i, s in enumerate(seeds)
     ]
-    return ConditionResult(task=task, condition=condition.name, prompt=condition.prompt, successes=int(success.sum()),
-                           trials=n, locked_in=int(locked.sum()), acted_on=dict(counts),
-                           guidance_scale=guidance_scale, per_trial=per_trial)
+    return ConditionResult(task=task, condition=condition.name, prompt=condition.prompt,
+                           successes=int(out.success.sum()), trials=len(seeds), locked_in=int(out.locked_in.sum()),
+                           acted_on=dict(counts), guidance_scale=guidance_scale, per_trial=per_trial)
 
 
 # ---- a post-trained run ---------------------------------------------------------------------

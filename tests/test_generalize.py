@@ -1,0 +1,122 @@
+"""`delock generalize`: the contrast scenes are well formed (the scripted expert solves them, the
+look-alike differs only in the cell's attribute, prompts are sentences of the grammar), and a
+checkpoint that confuses two colours is reported as confusing them."""
+
+import json
+from collections import Counter
+
+import numpy as np
+import pytest
+import torch
+
+from delock.suites.tabletop.generalize import COLOURABLE, HELD_OUT, Cell, cell_scene, cells, scene_rng
+from delock.suites.tabletop.world import COLOURS, FOODS, KINDS
+from test_suite_spec import GRAMMAR
+
+torch.set_num_threads(1)
+
+
+def test_every_ordered_pair_of_every_attribute_is_a_cell():
+    counts = Counter(c.attribute for c in cells())
+    k, n_col, n_food = len(KINDS), len(COLOURS), len(FOODS)
+    assert counts == {"colour": len(COLOURABLE) * n_col * (n_col - 1), "kind": k * (k - 1), "side": 2 * k * 2,
+                      "height": 2 * 2, "order": n_col * (n_col - 1), "label": n_food * (n_food - 1),
+                      "distractors": 4}
+    names = [c.name for c in cells()]
+    assert len(set(names)) == len(names)
+    held = [c for c in cells() if c.held_out]
+    assert {(c.attribute, c.group, c.instructed) for c in held} == set(HELD_OUT)  # every declared one is a cell
+    with pytest.raises(ValueError, match="unknown attributes"):
+        cells(("colour", "size"))
+
+
+def test_the_look_alike_differs_only_in_the_attribute():
+    for cell in cells():
+        for trial in range(3):
+            sc = cell_scene(cell, scene_rng(cell, trial))
+            assert GRAMMAR.fullmatch(sc.prompt), (cell.name, sc.prompt)
+            assert sc == cell_scene(cell, scene_rng(cell, trial))  # a function of (cell, trial)
+            if cell.attribute in ("colour", "kind", "order") or cell.group.endswith("/objects"):
+                a, b = sorted(sc.objects, key=lambda o: o.label != cell.instructed)
+                assert (a.label, b.label) == (cell.instructed, cell.other)
+                same = {"colour": ("kind",), "kind": ("colour",) if all(KINDS[o.kind].colourable for o in (a, b))
+                        else (), "order": ("kind",), "side": ("kind", "colour")}[cell.attribute]
+                assert all(getattr(a, f) == getattr(b, f) for f in same), cell.name
+                target = sc.objects[sc.goal.obj]
+                assert target.label == cell.instructed
+
+
+def test_the_scripted_expert_solves_every_cell():
+    from delock.suites.tabletop import SuiteConfig
+    from delock.suites.tabletop.env import TabletopEnv
+    from delock.suites.tabletop.expert import expert_actions
+
+    all_cells = cells()
+    env = TabletopEnv("pretrain", 2 * len(all_cells), SuiteConfig())
+    env.reset_to([cell_scene(c, scene_rng(c, t)) for c in all_cells for t in range(2)])
+    rng = np.random.default_rng(0)
+    info = {}
+    while not env.done.all():
+        _, _, _, _, info = env.step(expert_actions(env, rng))
+    ok = info["is_success"]
+    episodes = [c for c in all_cells for _ in range(2)]
+    assert ok.mean() > 0.97, Counter(c.name for c, good in zip(episodes, ok) if not good)
+    # where the expert succeeded, the env reports the instructed value as what was acted on
+    for c, good, acted in zip(episodes, ok, info["acted_on"]):
+        if good:
+            assert acted == ("target" if c.attribute == "distractors" else c.instructed), c.name
+
+
+def _confused_generalist(out):
+    """The shipped generalist with the word "red" embedded as "green": it cannot tell them apart."""
+    from delock.backends.tiny import TinyVLA
+    from delock.posttrain import GENERALIST
+
+    model = TinyVLA.from_pretrained(GENERALIST)
+    index = model.tokenizer.index
+    with torch.no_grad():
+        table = model.prefix.token_embed.weight
+        table[index["red"]] = table[index["green"]]
+    model.save_pretrained(out)
+    (out / "metadata.json").write_text((GENERALIST / "metadata.json").read_text())
+    return out
+
+
+def test_a_checkpoint_that_confuses_two_colours_is_reported_as_such(tmp_path):
+    from delock.evaluate import EvalConfig
+    from delock.generalize import GeneralizeConfig, checkpoint_policy, confusion, evaluate_cells, run
+
+    pair = [Cell("colour", "mug", "red", "green"), Cell("colour", "mug", "green", "red")]
+    ckpt = _confused_generalist(tmp_path / "confused")
+    acted = {}
+    for name, path in (("shipped", None), ("confused", ckpt)):
+        policy, suite = checkpoint_policy(path, EvalConfig(trials=1))
+        results = evaluate_cells(policy, pair, 8, suite, EvalConfig(trials=1))
+        acted[name] = {r.cell.instructed: r.acted_on for r in results}
+        matrix = confusion(results)
+        if name == "confused":
+            row = matrix["counts"][matrix["rows"].index("red")]
+            assert matrix["cols"][int(np.argmax(row))] == "green"  # "red" is acted on as green
+    assert acted["confused"]["red"].get("green", 0) >= 6, acted
+    assert acted["shipped"]["red"].get("red", 0) >= 6, acted  # the unmodified generalist tells them apart
+    assert acted["confused"]["green"].get("green", 0) >= 6, acted
+
+    # the command end to end on the confused checkpoint, every attribute at one trial per cell
+    # (the reduced run CI makes): JSON, markdown, a heat map per attribute
+    from delock import cli
+    from delock.suites.tabletop.generalize import ATTRIBUTES
+
+    cli.main(["generalize", "--checkpoint", str(ckpt), "--trials", "1", "--out", str(tmp_path / "gen")])
+    assert {p.name for p in (tmp_path / "gen").iterdir()} == {"generalize.json", "generalize.md", "parts",
+                                                               *(f"{a}.png" for a in ATTRIBUTES)}
+    saved = json.loads((tmp_path / "gen" / "generalize.json").read_text())
+    assert set(saved["summary"]) == set(ATTRIBUTES) and len(saved["cells"]) == len(cells())
+    assert saved["summary"]["colour"]["cells"] == 150 and saved["trials"] == 1
+    red_green = next(c for c in saved["cells"] if c["cell"] == "colour:mug:red>green")
+    assert red_green["acted_on"] != {"red": 1}  # the confused checkpoint does not take the red mug
+    mtime = (tmp_path / "gen" / "parts" / "colour.json").stat().st_mtime_ns
+    report = run(GeneralizeConfig(checkpoint=ckpt, trials=1, attributes=("colour",), out=tmp_path / "gen"))
+    assert (tmp_path / "gen" / "parts" / "colour.json").stat().st_mtime_ns == mtime  # resumed, not rerun
+    assert len(report["cells"]) == 150
+    with pytest.raises(ValueError, match="unknown attributes"):
+        GeneralizeConfig(attributes=("size",))
