@@ -120,3 +120,48 @@ def test_a_checkpoint_that_confuses_two_colours_is_reported_as_such(tmp_path):
     assert len(report["cells"]) == 150
     with pytest.raises(ValueError, match="unknown attributes"):
         GeneralizeConfig(attributes=("size",))
+
+
+def _scenes(n, **kw):
+    from delock.suites.tabletop.env import _seed_rng
+    from delock.suites.tabletop.pretrain import pretrain_scene
+
+    return [pretrain_scene(_seed_rng(s), 0.5, 0, **kw) for s in range(n)]
+
+
+def test_hold_out_keeps_every_held_out_composition_out_of_pretraining():
+    from delock.suites.tabletop.generalize import shows_held_out
+
+    shown = [sc for sc in _scenes(3000, contrast=0.3) if shows_held_out(sc)]
+    assert len(shown) > 10  # without hold_out they do occur (the test can fail)
+    assert not any(shows_held_out(sc) for sc in _scenes(3000, contrast=0.3, hold_out=True))
+    # each declared composition is what shows_held_out detects in its own cell's scenes
+    for cell in (c for c in cells() if c.held_out):
+        assert shows_held_out(cell_scene(cell, scene_rng(cell, 0))), cell.name
+
+
+def test_contrast_scenes_are_contrast_pairs_of_training_cells():
+    from delock.suites.tabletop.env import _seed_rng
+    from delock.suites.tabletop.generalize import contrast_scene, shows_held_out
+
+    pairs = [(contrast_scene(_seed_rng(s), 0), contrast_scene(_seed_rng(s), 1)) for s in range(200)]
+    assert all(a.family == b.family == "contrast" for a, b in pairs)
+    colour = [(a, b) for a, b in pairs if a.prompt.startswith("put") and {o.kind for o in a.objects} == {a.objects[0].kind}
+              and len(a.objects) == 2 and a.objects[0].colour != a.objects[1].colour]
+    assert colour
+    for a, b in colour:  # the same two objects where they were; the words name the other one
+        assert [(o.kind, o.colour, o.pos) for o in a.objects] == [(o.kind, o.colour, o.pos) for o in b.objects]
+        assert a.prompt != b.prompt and a.goal.obj != b.goal.obj
+    assert not any(shows_held_out(sc) for pair in pairs for sc in pair)
+    mixed = _scenes(400, contrast=0.5)
+    assert 0.1 < sum(sc.family == "contrast" for sc in mixed) / len(mixed) < 0.4  # half the broad half
+
+
+def test_a_cell_and_its_mirror_draw_the_same_layout():
+    for cell in cells():
+        if cell.attribute == "distractors":
+            continue
+        mirror = Cell(cell.attribute, cell.group, cell.other, cell.instructed)
+        a, b = cell_scene(cell, scene_rng(cell, 0)), cell_scene(mirror, scene_rng(cell, 0))
+        assert a.objects == b.objects and a.fixtures == b.fixtures and a.doors == b.doors, cell.name
+        assert a.prompt != b.prompt and a.goal != b.goal, cell.name

@@ -1,7 +1,7 @@
 """`delock generalize`: a checkpoint's grounding on scenes of the grammar that no benchmark task
 builds (`delock.suites.tabletop.generalize`): for every attribute (colour, kind, left/right,
 upper/lower, block order, door label, distractor count), every ordered pair of values, `trials`
-episodes on seeds of their own.
+episodes on seeds of their own (`--split validation` to choose, `test` to report).
 
     out/generalize.json     per cell: successes, trials, 95% interval, what was acted on; per
                             attribute: the confusion matrix (instructed value × acted-on value)
@@ -17,6 +17,7 @@ from __future__ import annotations
 from collections import Counter, defaultdict
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 import torch
@@ -24,7 +25,7 @@ import torch
 from delock.checkpoint import atomic_write_bytes, atomic_write_json, read_json
 from delock.evaluate import EvalConfig, model_policy, roll_out, wilson_interval
 from delock.guidance import GuidanceConfig
-from delock.suites.tabletop.generalize import ATTRIBUTES, Cell, cell_scene, cells, scene_rng
+from delock.suites.tabletop.generalize import ATTRIBUTES, SPLIT_SALTS, Cell, cell_scene, cells, scene_rng
 
 NOTHING = "nothing"
 
@@ -35,6 +36,7 @@ class GeneralizeConfig:
 
     checkpoint: Path | None = None     # default: the shipped generalist
     trials: int = 30                   # per cell
+    split: Literal["validation", "test"] = "test"  # choose on validation, report on test
     attributes: tuple[str, ...] = ATTRIBUTES
     out: Path = Path("results/generalize")
     bar: float = 0.85
@@ -49,6 +51,8 @@ class GeneralizeConfig:
         if not 0 < self.bar <= 1:
             raise ValueError(f"bar must lie in (0, 1], got {self.bar}")
         cells(tuple(self.attributes))  # unknown attribute names fail before any model loads
+        if self.split not in SPLIT_SALTS:
+            raise ValueError(f"split must be one of {sorted(SPLIT_SALTS)}, got {self.split!r}")
 
 
 @dataclass
@@ -71,7 +75,7 @@ class CellResult:
 
 
 def evaluate_cells(policy, cell_list: list[Cell], trials: int, suite_config, cfg: EvalConfig,
-                   batch: int = 256) -> list[CellResult]:
+                   batch: int = 256, split: str = "test") -> list[CellResult]:
     """`trials` episodes of every cell, rolled out `batch` at a time in one vectorized env."""
     from delock.suites.tabletop.env import TabletopEnv
 
@@ -81,7 +85,7 @@ def evaluate_cells(policy, cell_list: list[Cell], trials: int, suite_config, cfg
     for start in range(0, len(jobs), batch):
         part = jobs[start:start + batch]
         env = TabletopEnv("pretrain", len(part), suite_config)
-        obs = env.reset_to([cell_scene(c, scene_rng(c, t)) for c, t in part], seeds=list(range(start, start + len(part))))
+        obs = env.reset_to([cell_scene(c, scene_rng(c, t, split)) for c, t in part], seeds=list(range(start, start + len(part))))
         out = roll_out(policy, env, obs, cfg)
         for (c, _), ok, what in zip(part, out.success, out.acted_on):
             success[c.name] += int(ok)
@@ -153,8 +157,9 @@ def plot_attribute(attribute: str, results: list[CellResult], matrix: dict, out:
     return path
 
 
-def _markdown(summary: dict, parts: dict[str, list[CellResult]], bar: float, label: str, trials: int) -> str:
-    lines = [f"# `delock generalize`: {label}", "", f"{trials} trials per cell; bar {bar:.0%}.", "",
+def _markdown(summary: dict, parts: dict[str, list[CellResult]], bar: float, label: str, trials: int,
+              split: str) -> str:
+    lines = [f"# `delock generalize`: {label}", "", f"{trials} trials per cell on the {split} seeds; bar {bar:.0%}.", "",
              "| attribute | cells | at the bar | mean success | lowest cell | its success | held-out cells |",
              "|---|---|---|---|---|---|---|"]
     for attr, s in summary.items():
@@ -203,14 +208,14 @@ def run(cfg: GeneralizeConfig) -> dict:
     out = Path(cfg.out)
     (out / "parts").mkdir(parents=True, exist_ok=True)
     label = str(cfg.checkpoint) if cfg.checkpoint else "delock/assets/generalist (shipped)"
-    identity = {"checkpoint": label, "trials": cfg.trials, "noise_scale": eval_cfg.noise_scale_for("tabletop"),
+    identity = {"checkpoint": label, "trials": cfg.trials, "split": cfg.split, "noise_scale": eval_cfg.noise_scale_for("tabletop"),
                 "execute_steps": cfg.execute_steps}
     parts: dict[str, list[CellResult]] = {}
     for attr in cfg.attributes:
         part_path = out / "parts" / f"{attr}.json"
         results = _load_part(part_path, identity)
         if results is None:
-            results = evaluate_cells(policy, cells((attr,)), cfg.trials, suite, eval_cfg, cfg.batch)
+            results = evaluate_cells(policy, cells((attr,)), cfg.trials, suite, eval_cfg, cfg.batch, cfg.split)
             atomic_write_json(part_path, {"identity": identity, "cells": [r.to_dict() for r in results]})
         parts[attr] = results
         s = _attribute_summary(results, cfg.bar)
@@ -223,7 +228,7 @@ def run(cfg: GeneralizeConfig) -> dict:
     report = {**identity, "bar": cfg.bar, "summary": summary, "confusion": matrices,
               "cells": [r.to_dict() for rs in parts.values() for r in rs]}
     atomic_write_json(out / "generalize.json", report)
-    atomic_write_bytes(out / "generalize.md", _markdown(summary, parts, cfg.bar, label, cfg.trials).encode())
+    atomic_write_bytes(out / "generalize.md", _markdown(summary, parts, cfg.bar, label, cfg.trials, cfg.split).encode())
     met = sum(s["at_bar"] for s in summary.values())
     total = sum(s["cells"] for s in summary.values())
     print(f"{met}/{total} cells at or above {cfg.bar:.0%}; {out / 'generalize.md'}")

@@ -63,6 +63,10 @@ class PretrainConfig:
     instructions_per_scene: int | None = None  # tabletop: each scene under this many instructions (None: 2; LIBERO 1)
     recovery_share: float = 0.0    # tabletop: share of episodes with one executed gripper slip and its recovery
     grip_timing: Literal["arrive", "settle"] = "arrive"  # tabletop: the expert grips on landing, or a step later
+    # tabletop: share of the broad scenes drawn from the grammar's contrast cells (`delock generalize`'s kinds of
+    # scene, held-out cells excluded), and whether scenes showing a held-out composition are drawn again
+    contrast_share: float = 0.0
+    hold_out: bool = False
     init: Path | None = None       # start from this checkpoint (same model config) instead of from scratch
     # the visual encoder's stride-2 conv channels (None: the size's own); each conv fewer doubles the
     # token grid's side: at 64 px, (16, 48) gives 8 × 8 image tokens per camera instead of 4 × 4
@@ -100,6 +104,10 @@ class PretrainConfig:
             raise ValueError("recovery_share applies to the tabletop suite only")
         if self.suite != "tabletop" and self.grip_timing != "arrive":
             raise ValueError("grip_timing applies to the tabletop suite only")
+        if not 0.0 <= self.contrast_share <= 1.0:
+            raise ValueError(f"contrast_share must be in [0, 1], got {self.contrast_share}")
+        if self.suite != "tabletop" and (self.contrast_share > 0 or self.hold_out):
+            raise ValueError("contrast_share and hold_out apply to the tabletop suite only")
         if self.stem_channels is not None and any(c < 1 for c in self.stem_channels):
             raise ValueError(f"stem_channels must be positive, got {self.stem_channels}")
         if self.token_merge is not None and self.token_merge < 1:
@@ -172,7 +180,8 @@ def run(cfg: PretrainConfig) -> Path:
     t0 = time.time()
     extra = ({"workers": cfg.sim_workers} if cfg.suite == "libero"
              else {"pretrain_instructions": cfg.instructions_per_scene, "pretrain_recovery": cfg.recovery_share,
-                   "grip_timing": cfg.grip_timing})
+                   "grip_timing": cfg.grip_timing, "pretrain_contrast": cfg.contrast_share,
+                   "pretrain_hold_out": cfg.hold_out})
     suite_config = registry.suite_config(cfg.suite, image_size=cfg.image_size, action_repr=cfg.action_repr, **extra)
     print(f"generating {cfg.episodes} {cfg.suite} pre-training episodes (seed {cfg.data_seed}) ...")
     data = registry.generate_demos(cfg.suite, "pretrain", cfg.episodes, cfg.data_seed, suite_config)

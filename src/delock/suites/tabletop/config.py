@@ -33,6 +33,12 @@ class SuiteConfig:
         (`expert.slip_grip`). Benchmark demos (post-training data) never slip.
     grip_timing: when the scripted expert closes (opens) the gripper: "arrive" = in the step that
         lands on the object (drop point); "settle" = one step later, with the hand already there.
+    pretrain_contrast: share of the broad (non-benchmark) pre-training scenes drawn from the
+        grammar's contrast cells (`generalize.contrast_scene`: the instructed thing beside a
+        look-alike that differs in one attribute only; held-out cells never drawn). 0 draws
+        nothing, so data generated before this option existed stay byte-identical.
+    pretrain_hold_out: redraw every pre-training scene that shows a declared held-out
+        composition (`generalize.HELD_OUT`), so `delock generalize` tests them unseen.
     """
 
     image_size: int = 64
@@ -45,6 +51,8 @@ class SuiteConfig:
     pretrain_instructions: int = 1
     pretrain_recovery: float = 0.0
     grip_timing: Literal["arrive", "settle"] = "arrive"
+    pretrain_contrast: float = 0.0
+    pretrain_hold_out: bool = False
 
     def __post_init__(self) -> None:
         if not isinstance(self.image_size, int) or not 16 <= self.image_size <= 256:
@@ -65,5 +73,7 @@ class SuiteConfig:
             raise ValueError(f"pretrain_instructions must be an int in [1, 4], got {self.pretrain_instructions!r}")
         if not 0.0 <= self.pretrain_recovery <= 1.0:
             raise ValueError(f"pretrain_recovery must be in [0, 1], got {self.pretrain_recovery!r}")
+        if not 0.0 <= self.pretrain_contrast <= 1.0:
+            raise ValueError(f"pretrain_contrast must be in [0, 1], got {self.pretrain_contrast!r}")
         if self.grip_timing not in GRIP_TIMINGS:
             raise ValueError(f"grip_timing must be one of {GRIP_TIMINGS}, got {self.grip_timing!r}")

@@ -143,7 +143,8 @@ class TabletopEnv:
         for seed in seeds:
             if self.task is None:
                 variant, scene_seed = divmod(seed, VARIANT_STRIDE)
-                scenes.append(pretrain_scene(_seed_rng(scene_seed), self.config.pretrain_task_mix, variant))
+                scenes.append(pretrain_scene(_seed_rng(scene_seed), self.config.pretrain_task_mix, variant,
+                                             self.config.pretrain_contrast, self.config.pretrain_hold_out))
             else:
                 scenes.append(condition_scene(self.task.id, _seed_rng(seed), self.condition))
         return self.reset_to(scenes, seeds)

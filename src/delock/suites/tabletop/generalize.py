@@ -23,6 +23,7 @@ the rest.
 
 from __future__ import annotations
 
+import re
 import zlib
 from dataclasses import dataclass, replace
 
@@ -45,7 +46,9 @@ HELD_OUT: frozenset[tuple[str, str, str]] = frozenset({
     ("colour", "bowl", "purple"), ("colour", "cup", "orange"), ("colour", "ball", "green"),
     ("side", "banana/objects", "left"), ("side", "bowl/plates", "right"), ("order", "block", "yellow"),
 })
-SALT = 0x6E4E  # scene seeds of this module never meet pre-training's, validation's or test's
+# Scene seeds of this module never meet pre-training's or the benchmark's validation and test seeds:
+# they come from their own generator (`scene_rng`), salted per split.
+SPLIT_SALTS: dict[str, int] = {"test": 0x6E4E, "validation": 0x6E4F}
 
 
 @dataclass(frozen=True)
@@ -70,6 +73,46 @@ class Cell:
 
 def is_held_out(cell: Cell) -> bool:
     return (cell.attribute, cell.group, cell.instructed) in HELD_OUT
+
+
+def shows_held_out(scene: Scene) -> bool:
+    """Whether a scene shows a held-out composition: a held-out kind × colour anywhere in it, or a
+    prompt that instructs a held-out relation × kind or block order."""
+    for attribute, group, value in HELD_OUT:
+        if attribute == "colour" and any(o.kind == group and o.colour == value for o in scene.objects):
+            return True
+        if attribute == "side":
+            kind, setup = group.split("/")
+            named = (re.fullmatch(rf"put {value} {kind} .*", scene.prompt) if setup == "objects"
+                     else re.fullmatch(rf"put (\w+ )?{kind} on {value} plate", scene.prompt))
+            if named:
+                return True
+        if attribute == "order" and scene.prompt.startswith(f"stack {value} block on "):
+            return True
+    return False
+
+
+def mirror(cell: Cell) -> Cell:
+    """The cell with the instructed and look-alike values swapped (its scenes share the layout)."""
+    return cell if cell.attribute == "distractors" else Cell(cell.attribute, cell.group, cell.other, cell.instructed)
+
+
+def training_cells() -> list[Cell]:
+    """The cells a pre-training may draw contrast scenes from: neither the cell nor its mirror is
+    held out (a held-out colour must not even stand beside the instructed thing)."""
+    return [c for c in cells() if not c.held_out and not mirror(c).held_out]
+
+
+def contrast_scene(rng: np.random.Generator, variant: int = 0) -> Scene:
+    """A pre-training scene of a random training cell; odd variants instruct the look-alike instead
+    (its mirror cell draws the same layout: a contrast pair, only the words tell the two apart)."""
+    pool = training_cells()
+    for _ in range(100):  # a kind or distractor cell may draw a held-out kind × colour: draw again
+        cell = pool[int(rng.integers(len(pool)))]
+        scene = cell_scene(mirror(cell) if variant % 2 else cell, rng)
+        if not shows_held_out(scene):  # the mirror has the same things, so both variants agree
+            return replace(scene, family="contrast")
+    raise RuntimeError("100 contrast scenes in a row showed a held-out composition")
 
 
 def _pairs(values) -> list[tuple[str, str]]:
@@ -102,9 +145,11 @@ def cells(attributes: tuple[str, ...] = ATTRIBUTES) -> list[Cell]:
     return out
 
 
-def scene_rng(cell: Cell, trial: int) -> np.random.Generator:
-    """The generator of trial `trial` of `cell`: a function of the cell's name, not its position."""
-    return np.random.default_rng([SALT, zlib.crc32(cell.name.encode()), int(trial)])
+def scene_rng(cell: Cell, trial: int, split: str = "test") -> np.random.Generator:
+    """The generator of trial `trial` of `cell` on `split`: a function of the cell's name, not its position."""
+    if split not in SPLIT_SALTS:
+        raise ValueError(f"split must be one of {sorted(SPLIT_SALTS)}, got {split!r}")
+    return np.random.default_rng([SPLIT_SALTS[split], zlib.crc32(cell.name.encode()), int(trial)])
 
 
 def _start(rng) -> tuple[float, float]:
@@ -120,30 +165,33 @@ def _colour_of(kind: str, rng) -> str | None:
     return str(COLOURS[int(rng.integers(len(COLOURS)))]) if KINDS[kind].colourable else None
 
 
-def _place_pair(rng, kind_a: str, colour_a, kind_b: str, colour_b, label_a: str, label_b: str,
-                name_a: str, family: str) -> Scene:
-    """The instructed object (a) and its look-alike (b), in random order, and a fixture."""
+def _place_pair(rng, specs: tuple[tuple[str, str | None, str], ...], instructed: str, name: str,
+                family: str) -> Scene:
+    """Two objects (kind, colour, label) in random order and a fixture; the one labelled
+    `instructed` is the goal, named `name` in the prompt. `specs` come in the cell's canonical
+    order, so a cell and its mirror (the values swapped) draw the same layout from the same rng."""
     ee = _start(rng)
     lay = Layout(rng, [(ee, 0.05)])
     fixture = _fixture(rng, lay)
-    a = Obj(kind_a, colour_a, lay.sample(KINDS[kind_a].radius, ANYWHERE), label_a)
-    b = Obj(kind_b, colour_b, lay.sample(KINDS[kind_b].radius, ANYWHERE), label_b)
-    objects, target = ((a, b), 0) if rng.random() < 0.5 else ((b, a), 1)
-    return Scene(objects, (fixture,), (), (), ee, grammar.place(name_a, fixture.kind), Goal("place", target, 0),
+    objects = [Obj(k, c, lay.sample(KINDS[k].radius, ANYWHERE), label) for k, c, label in specs]
+    if rng.random() < 0.5:
+        objects.reverse()
+    target = [o.label for o in objects].index(instructed)
+    return Scene(tuple(objects), (fixture,), (), (), ee, grammar.place(name, fixture.kind), Goal("place", target, 0),
                  BOTH, family)
 
 
 def cell_scene(cell: Cell, rng: np.random.Generator) -> Scene:
     """One scene of `cell`: labels are attribute values (what `acted_on` reports)."""
     attr, a, b = cell.attribute, cell.instructed, cell.other
+    first, second = sorted((a, b))  # the layout's order: the same for a cell and its mirror
     if attr == "colour":
         k = cell.group
-        return _place_pair(rng, k, a, k, b, a, b, describe(k, a), "generalize/colour")
+        return _place_pair(rng, ((k, first, first), (k, second, second)), a, describe(k, a), "generalize/colour")
     if attr == "kind":
         colour = str(COLOURS[int(rng.integers(len(COLOURS)))])
-        ca = colour if KINDS[a].colourable else None
-        cb = colour if KINDS[b].colourable else None
-        return _place_pair(rng, a, ca, b, cb, a, b, a, "generalize/kind")  # the bare kind names it
+        specs = tuple((k, colour if KINDS[k].colourable else None, k) for k in (first, second))
+        return _place_pair(rng, specs, a, a, "generalize/kind")  # the bare kind names it
     if attr == "side":
         kind, setup = cell.group.split("/")
         colour = _colour_of(kind, rng)
@@ -169,14 +217,14 @@ def cell_scene(cell: Cell, rng: np.random.Generator) -> Scene:
     if attr == "order":
         ee = _start(rng)
         lay = Layout(rng, [(ee, 0.05)])
-        blocks = [Obj("block", c, lay.sample(KINDS["block"].radius, (-0.8, 0.8, -0.6, 0.8)), c) for c in (a, b)]
+        blocks = [Obj("block", c, lay.sample(KINDS["block"].radius, (-0.8, 0.8, -0.6, 0.8)), c) for c in (first, second)]
         if rng.random() < 0.5:
             blocks.reverse()
         top, base = (0, 1) if blocks[0].colour == a else (1, 0)
         return Scene(tuple(blocks), (), (), (), ee, grammar.stack(a, b), Goal("stack", top, base), BOTH,
                      "generalize/order")
     if attr == "label":
-        icons = (a, b) if rng.random() < 0.5 else (b, a)
+        icons = (first, second) if rng.random() < 0.5 else (second, first)
         bodies, doors, ee = cabinet_scene(rng, icons)
         doors = [replace(d, label=icon) for d, icon in zip(doors, icons)]
         return Scene((), (), tuple(bodies), tuple(doors), ee, grammar.open_labeled_door(a),
