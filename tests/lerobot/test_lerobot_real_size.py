@@ -176,25 +176,31 @@ def test_bf16_keeps_adapters_projections_and_anchor_fp32_and_small_updates_land(
     assert all(p.dtype == torch.float32 for p in trainable.values())
 
 
-def test_the_unused_adapters_are_the_last_vlm_layers_output_path():
-    """DDP needs find_unused_parameters: the last VLM layer's attention output and FFN feed nothing
-    the loss sees (the expert reads the prefix's keys and values only)."""
+@pytest.mark.parametrize("kind, layer, unused", [
+    ("pi05", "language_model.layers.", {"self_attn.o_proj", "mlp.gate_proj", "mlp.up_proj", "mlp.down_proj"}),
+    ("pi0", "language_model.layers.", {"self_attn.o_proj", "mlp.gate_proj", "mlp.up_proj", "mlp.down_proj"}),
+    ("smolvla", "text_model.layers.", {"self_attn.q_proj", "self_attn.o_proj", "mlp.gate_proj", "mlp.up_proj",
+                                       "mlp.down_proj"}),
+])
+def test_the_unused_adapters_are_the_last_vlm_layers_output_path(kind, layer, unused):
+    """DDP needs find_unused_parameters: the last VLM layer's attention output and FFN (SmolVLA: and
+    its queries) feed nothing the loss sees (the expert reads the prefix's keys and values only)."""
     from delock.backends.lerobot.families import get_family
     from delock.backends.lerobot.recipes import prepare
     from delock.backends.lerobot.testing import TINY_DEPTH, raw_batch, tiny_policy, tiny_processors
     from delock.recipes import get_recipe
 
-    policy = tiny_policy("pi05", seed=1)
+    policy = tiny_policy(kind, seed=1)
     pre = tiny_processors(policy)[0]
-    policy, _ = prepare(get_recipe("delock"), policy, get_family("lerobot-pi05"))
+    policy, _ = prepare(get_recipe("delock"), policy, get_family(f"lerobot-{kind}"))
     batch = pre(raw_batch(2, 0))
     batch["action"] = torch.rand(2, 10, 3)
+    policy.train()
     policy(batch)[0].backward()
-    unused = sorted(n for n, p in policy.named_parameters() if p.requires_grad and p.grad is None)
-    last = f"language_model.layers.{TINY_DEPTH - 1}."
-    assert len(unused) == 8 and all(last in n for n in unused)
-    assert {n.split(last)[1].split(".lora_")[0] for n in unused} == \
-        {"self_attn.o_proj", "mlp.gate_proj", "mlp.up_proj", "mlp.down_proj"}
+    idle = sorted(n for n, p in policy.named_parameters() if p.requires_grad and p.grad is None)
+    last = f"{layer}{TINY_DEPTH - 1}."
+    assert len(idle) == 2 * len(unused) and all(last in n for n in idle)  # lora_A and lora_B of each
+    assert {n.split(last)[1].split(".lora_")[0] for n in idle} == unused
 
 
 def test_cuda_asked_for_without_cuda_is_an_error():
