@@ -86,18 +86,6 @@ class LerobotPosttrainConfig:
             raise ValueError(f"num_workers must be >= 0, got {self.num_workers}")
         self.train_config()  # batch / micro-batch / step checks, before any model loads
 
-    @property
-    def resolved_dtype(self) -> str:
-        from delock.backends.lerobot.families import FAMILIES
-
-        return resolve_dtype(FAMILIES[self.backend], self.dtype)
-
-    @property
-    def resolved_checkpointing(self) -> bool:
-        from delock.backends.lerobot.families import FAMILIES
-
-        return resolve_checkpointing(FAMILIES[self.backend], self.gradient_checkpointing)
-
     def train_config(self, anchored: bool = True) -> TrainConfig:
         return TrainConfig(steps=self.steps, batch_size=self.batch_size, lr=self.lr, warmup_steps=self.warmup_steps,
                            weight_decay=self.weight_decay, seed=self.seed, log_every=self.log_every,
@@ -266,7 +254,8 @@ def run(cfg: LerobotPosttrainConfig) -> Path:
     match = match_features(config, meta.features, cfg.rename_map)
     config.input_features, config.output_features = match.input_features, match.output_features
     if family.memory_options:
-        config.dtype, config.gradient_checkpointing = cfg.resolved_dtype, cfg.resolved_checkpointing
+        config.dtype = resolve_dtype(family, cfg.dtype)
+        config.gradient_checkpointing = resolve_checkpointing(family, cfg.gradient_checkpointing)
     negatives = _negatives(dataset_tasks(meta), cfg.train_prompt)
     say(f"features of {cfg.dataset} → {cfg.policy_path}:\n{describe(match)}")
     train_cfg = cfg.train_config(anchored=recipe.vision == "anchored")
@@ -276,7 +265,7 @@ def run(cfg: LerobotPosttrainConfig) -> Path:
         check_fits(estimate, device)
 
     policy, family = load_policy(cfg.backend, cfg.policy_path, device, config)
-    dataset = open_dataset(cfg.dataset, policy.config.chunk_size)
+    dataset = open_dataset(cfg.dataset, policy.config.chunk_size, meta.fps)  # the metadata read above
     pre, post = load_processors(policy, cfg.policy_path, meta.stats, cfg.tokenizer, match.rename_map)
     torch.manual_seed(cfg.seed)  # LoRA init draws from torch's global RNG
     policy, anchor = prepare(recipe, policy, family, cfg.anchor_projector)
