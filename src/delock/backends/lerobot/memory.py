@@ -19,6 +19,7 @@ buffers. Tested against the same counts on real tensors of a tiny model (tests/l
 from __future__ import annotations
 
 import copy
+import dataclasses
 from dataclasses import asdict, dataclass
 from typing import Literal
 
@@ -154,7 +155,10 @@ def estimate(family, config, recipe, micro_batch: int, anchor_projector: bool = 
         policy.model.gradient_checkpointing_enable()
         ckpt = _line([saved_activation_bytes(policy, family, r) for r in SIZES])
         per_sample, fixed = ckpt[0] + per_sample // _depth(policy), ckpt[1]
-    policy, _ = _prepared(prepare, recipe, policy, family, anchor_projector)
+    # prepare() would build a DriftAnchor, which reads its snapshot's values (meta tensors have
+    # none): an anchored recipe trains what the free-vision one trains; the anchor is counted by name
+    trains_like = dataclasses.replace(recipe, vision="train") if recipe.vision == "anchored" else recipe
+    policy, _ = prepare(trains_like, policy, family, anchor_projector)
     trainable = [p for p in policy.parameters() if p.requires_grad]
     anchored = 0
     if recipe.vision == "anchored":
@@ -162,19 +166,10 @@ def estimate(family, config, recipe, micro_batch: int, anchor_projector: bool = 
         anchored = sum(p.numel() for n, p in policy.named_parameters() if match(plain_key(n)))
     return MemoryEstimate(weights=_nbytes(policy.parameters()) + _nbytes(policy.buffers()),
                           gradients=_nbytes(trainable), optimizer=2 * _nbytes(trainable),
-                          anchor=2 * 4 * anchored, activations_fixed=max(fixed, 0),
+                          anchor=2 * 4 * anchored, activations_fixed=fixed,
                           activations_per_sample=per_sample, micro_batch=micro_batch,
                           dtype="bfloat16" if bf16 else "float32", gradient_checkpointing=checkpointing,
                           activations_measured=measured)
-
-
-def _prepared(prepare, recipe, policy, family, anchor_projector):
-    # prepare() builds a DriftAnchor, which reads its snapshot's values: count the anchor by name instead
-    if recipe.vision == "anchored":
-        import dataclasses
-
-        recipe = dataclasses.replace(recipe, vision="train")
-    return prepare(recipe, policy, family, anchor_projector)
 
 
 def estimate_for(cfg, config, recipe) -> MemoryEstimate:
