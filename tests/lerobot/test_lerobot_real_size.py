@@ -261,8 +261,17 @@ def test_the_memory_estimate_matches_the_tensors_of_a_tiny_step():
 
     family, recipe = get_family("lerobot-pi05"), get_recipe("delock")
     policy = tiny_policy("pi05", seed=0)
+    from torch.nn.attention import SDPBackend, sdpa_kernel
+
     saved_activation_bytes(policy, family, 2, device="cpu")  # a first forward builds lazy caches
-    real_saved = {r: saved_activation_bytes(policy, family, r, device="cpu") for r in (2, 4, 8)}
+    # SigLIP's attention goes through SDPA, whose CPU kernel depends on the machine: the math
+    # kernel saves ~3% less per row than the flash kernel (what a GPU runs, and what the meta
+    # estimate matches). Measured under each, the estimate is held to the costlier.
+    real_saved = {r: 0 for r in (2, 4, 8)}
+    for backend in (SDPBackend.MATH, SDPBackend.FLASH_ATTENTION):
+        with sdpa_kernel(backend):
+            for r in real_saved:
+                real_saved[r] = max(real_saved[r], saved_activation_bytes(policy, family, r, device="cpu"))
     with tiny_lerobot():
         est = estimate(family, tiny_config("pi05"), recipe, micro_batch=2)
     # within 2%: a few small tensors (caches, masks) are shared or not depending on what ran before
