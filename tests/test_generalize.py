@@ -165,3 +165,37 @@ def test_a_cell_and_its_mirror_draw_the_same_layout():
         a, b = cell_scene(cell, scene_rng(cell, 0)), cell_scene(mirror, scene_rng(cell, 0))
         assert a.objects == b.objects and a.fixtures == b.fixtures and a.doors == b.doors, cell.name
         assert a.prompt != b.prompt and a.goal != b.goal, cell.name
+
+
+def test_the_balanced_mix_spreads_contrast_over_attributes_and_names_kinds_bare():
+    from collections import Counter
+
+    from delock.suites.tabletop.env import _seed_rng
+    from delock.suites.tabletop.generalize import draw_training_cell
+    from delock.suites.tabletop.pretrain import BROAD_MIXES, BroadMix, broad_mix, place_family
+
+    balanced = broad_mix("balanced")
+    uniform = Counter(draw_training_cell(_seed_rng(s)).attribute for s in range(2000))
+    spread = Counter(draw_training_cell(_seed_rng(s), balanced.contrast_weights).attribute for s in range(2000))
+    assert uniform["label"] < 0.06 * 2000 and uniform["colour"] > 0.4 * 2000  # the base draw: by cell count
+    for attribute, weight in balanced.contrast_weights.items():
+        assert abs(spread[attribute] / 2000 - weight) < 0.03, (attribute, spread)
+
+    def place_stats(mix):
+        scenes = [place_family(_seed_rng(s), 0, mix) for s in range(1500)]
+        colourable = [o for sc in scenes for o in sc.objects if o.colour is not None
+                      and [p.kind for p in sc.objects].count(o.kind) == 1]
+        return max(len(sc.objects) for sc in scenes), sum(o.label == o.kind for o in colourable) / len(colourable)
+
+    assert place_stats(BROAD_MIXES["base"]) == (4, pytest.approx(0.3, abs=0.04))
+    assert place_stats(balanced) == (5, pytest.approx(0.6, abs=0.04))
+    # the base mix draws the scenes earlier generalists were trained on: passing it changes nothing
+    assert [sc.prompt for sc in _scenes(300, contrast=0.3)] == [sc.prompt for sc in _scenes(300, contrast=0.3, mix=BROAD_MIXES["base"])]
+    with pytest.raises(ValueError, match="unknown pre-training mix"):
+        broad_mix("wide")
+    with pytest.raises(ValueError, match="contrast_weights"):
+        BroadMix(contrast_weights={"size": 1.0})
+    with pytest.raises(ValueError, match="unknown pre-training mix"):
+        from delock.suites.tabletop.config import SuiteConfig
+
+        SuiteConfig(pretrain_mix="wide")

@@ -67,6 +67,7 @@ class PretrainConfig:
     # scene, held-out cells excluded), and whether scenes showing a held-out composition are drawn again
     contrast_share: float = 0.0
     hold_out: bool = False
+    broad_mix: str = "base"        # tabletop: how the broad scenes are drawn (suites.tabletop.pretrain.BROAD_MIXES)
     init: Path | None = None       # start from this checkpoint (same model config) instead of from scratch
     # the visual encoder's stride-2 conv channels (None: the size's own); each conv fewer doubles the
     # token grid's side: at 64 px, (16, 48) gives 8 × 8 image tokens per camera instead of 4 × 4
@@ -106,8 +107,8 @@ class PretrainConfig:
             raise ValueError("grip_timing applies to the tabletop suite only")
         if not 0.0 <= self.contrast_share <= 1.0:
             raise ValueError(f"contrast_share must be in [0, 1], got {self.contrast_share}")
-        if self.suite != "tabletop" and (self.contrast_share > 0 or self.hold_out):
-            raise ValueError("contrast_share and hold_out apply to the tabletop suite only")
+        if self.suite != "tabletop" and (self.contrast_share > 0 or self.hold_out or self.broad_mix != "base"):
+            raise ValueError("contrast_share, hold_out and broad_mix apply to the tabletop suite only")
         if self.stem_channels is not None and any(c < 1 for c in self.stem_channels):
             raise ValueError(f"stem_channels must be positive, got {self.stem_channels}")
         if self.token_merge is not None and self.token_merge < 1:
@@ -181,7 +182,7 @@ def run(cfg: PretrainConfig) -> Path:
     extra = ({"workers": cfg.sim_workers} if cfg.suite == "libero"
              else {"pretrain_instructions": cfg.instructions_per_scene, "pretrain_recovery": cfg.recovery_share,
                    "grip_timing": cfg.grip_timing, "pretrain_contrast": cfg.contrast_share,
-                   "pretrain_hold_out": cfg.hold_out})
+                   "pretrain_hold_out": cfg.hold_out, "pretrain_mix": cfg.broad_mix})
     suite_config = registry.suite_config(cfg.suite, image_size=cfg.image_size, action_repr=cfg.action_repr, **extra)
     print(f"generating {cfg.episodes} {cfg.suite} pre-training episodes (seed {cfg.data_seed}) ...")
     data = registry.generate_demos(cfg.suite, "pretrain", cfg.episodes, cfg.data_seed, suite_config)

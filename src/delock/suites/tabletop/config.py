@@ -39,6 +39,8 @@ class SuiteConfig:
         nothing, so data generated before this option existed stay byte-identical.
     pretrain_hold_out: redraw every pre-training scene that shows a declared held-out
         composition (`generalize.HELD_OUT`), so `delock generalize` tests them unseen.
+    pretrain_mix: how the broad scenes are drawn, a name of `pretrain.BROAD_MIXES` ("base": as
+        every generalist up to v6 saw them).
     """
 
     image_size: int = 64
@@ -53,6 +55,7 @@ class SuiteConfig:
     grip_timing: Literal["arrive", "settle"] = "arrive"
     pretrain_contrast: float = 0.0
     pretrain_hold_out: bool = False
+    pretrain_mix: str = "base"
 
     def __post_init__(self) -> None:
         if not isinstance(self.image_size, int) or not 16 <= self.image_size <= 256:
@@ -73,6 +76,9 @@ class SuiteConfig:
             raise ValueError(f"pretrain_instructions must be an int in [1, 4], got {self.pretrain_instructions!r}")
         if not 0.0 <= self.pretrain_recovery <= 1.0:
             raise ValueError(f"pretrain_recovery must be in [0, 1], got {self.pretrain_recovery!r}")
+        from delock.suites.tabletop.pretrain import broad_mix
+
+        broad_mix(self.pretrain_mix)  # raises on an unknown name
         if not 0.0 <= self.pretrain_contrast <= 1.0:
             raise ValueError(f"pretrain_contrast must be in [0, 1], got {self.pretrain_contrast!r}")
         if self.grip_timing not in GRIP_TIMINGS:

@@ -25,7 +25,7 @@ import numpy as np
 
 from delock.suites import spec
 from delock.suites.tabletop.config import SuiteConfig
-from delock.suites.tabletop.pretrain import pretrain_scene
+from delock.suites.tabletop.pretrain import broad_mix, pretrain_scene
 from delock.suites.tabletop.render import Camera, wrist_half
 from delock.suites.tabletop.scene import GOAL_KINDS, Scene
 from delock.suites.tabletop.sprites import OBJECT_ID, door_bin
@@ -144,7 +144,8 @@ class TabletopEnv:
             if self.task is None:
                 variant, scene_seed = divmod(seed, VARIANT_STRIDE)
                 scenes.append(pretrain_scene(_seed_rng(scene_seed), self.config.pretrain_task_mix, variant,
-                                             self.config.pretrain_contrast, self.config.pretrain_hold_out))
+                                             self.config.pretrain_contrast, self.config.pretrain_hold_out,
+                                             broad_mix(self.config.pretrain_mix)))
             else:
                 scenes.append(condition_scene(self.task.id, _seed_rng(seed), self.condition))
         return self.reset_to(scenes, seeds)

@@ -26,6 +26,7 @@ from __future__ import annotations
 import re
 import zlib
 from dataclasses import dataclass, replace
+from typing import Mapping
 
 import numpy as np
 
@@ -103,12 +104,25 @@ def training_cells() -> list[Cell]:
     return [c for c in cells() if not c.held_out and not mirror(c).held_out]
 
 
-def contrast_scene(rng: np.random.Generator, variant: int = 0) -> Scene:
-    """A pre-training scene of a random training cell; odd variants instruct the look-alike instead
-    (its mirror cell draws the same layout: a contrast pair, only the words tell the two apart)."""
+def draw_training_cell(rng: np.random.Generator, weights: Mapping[str, float] | None = None) -> Cell:
+    """A random training cell: uniform over all of them, or, with `weights`, an attribute by its
+    weight and then a cell uniformly within it."""
     pool = training_cells()
+    if weights is None:
+        return pool[int(rng.integers(len(pool)))]
+    names = [a for a in ATTRIBUTES if weights.get(a, 0) > 0 and any(c.attribute == a for c in pool)]
+    p = np.array([weights[a] for a in names], dtype=float)
+    attribute = names[int(rng.choice(len(names), p=p / p.sum()))]
+    group = [c for c in pool if c.attribute == attribute]
+    return group[int(rng.integers(len(group)))]
+
+
+def contrast_scene(rng: np.random.Generator, variant: int = 0, weights: Mapping[str, float] | None = None) -> Scene:
+    """A pre-training scene of a random training cell (`draw_training_cell`); odd variants instruct
+    the look-alike instead (its mirror cell draws the same layout: a contrast pair, only the words
+    tell the two apart)."""
     for _ in range(100):  # a kind or distractor cell may draw a held-out kind × colour: draw again
-        cell = pool[int(rng.integers(len(pool)))]
+        cell = draw_training_cell(rng, weights)
         scene = cell_scene(mirror(cell) if variant % 2 else cell, rng)
         if not shows_held_out(scene):  # the mirror has the same things, so both variants agree
             return replace(scene, family="contrast")

@@ -15,6 +15,10 @@ pretrain_instructions`). A scene with one candidate (T1, a lone object) repeats 
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+from types import MappingProxyType
+from typing import Mapping
+
 import numpy as np
 
 from delock.suites import spec
@@ -27,6 +31,60 @@ from delock.suites.tabletop.world import COLOURS, ICONS, KINDS
 
 _BOTH = ("third_person", "wrist")
 _WRIST = ("wrist",)
+
+
+@dataclass(frozen=True)
+class BroadMix:
+    """How the broad (non-benchmark) pre-training scenes are drawn.
+
+    bare_share: the chance that a colourable kind alone of its kind in a place scene is named
+        without its colour ("put mug on plate"); a food is always named bare.
+    place_max_objects: most objects in a place scene (the env holds 5).
+    contrast_weights: each attribute's share of the contrast scenes (`SuiteConfig.
+        pretrain_contrast`), a cell then drawn uniformly within it; None draws uniformly over all
+        training cells, so the attributes with most cells (colour: 150 of 330) dominate.
+    """
+
+    bare_share: float = 0.3
+    place_max_objects: int = 4
+    contrast_weights: Mapping[str, float] | None = None
+
+    def __post_init__(self) -> None:
+        from delock.suites.tabletop.generalize import ATTRIBUTES, MAX_DISTRACTORS
+
+        if not 0.0 <= self.bare_share <= 1.0:
+            raise ValueError(f"bare_share must be in [0, 1], got {self.bare_share!r}")
+        if not 1 <= self.place_max_objects <= MAX_DISTRACTORS + 1:
+            raise ValueError(f"place_max_objects must be in [1, {MAX_DISTRACTORS + 1}], got {self.place_max_objects!r}")
+        if self.contrast_weights is not None:
+            unknown = sorted(set(self.contrast_weights) - set(ATTRIBUTES))
+            if unknown or any(w < 0 for w in self.contrast_weights.values()) or not sum(self.contrast_weights.values()) > 0:
+                raise ValueError(f"contrast_weights must be non-negative weights of {ATTRIBUTES} with a positive sum, "
+                                 f"got {dict(self.contrast_weights)}")
+            object.__setattr__(self, "contrast_weights", MappingProxyType(dict(self.contrast_weights)))
+
+
+# `SuiteConfig.pretrain_mix` names one of these. "base": the broad families as v6 and earlier
+# generalists saw them (their data stay byte-identical). "balanced": what `delock generalize` found
+# missing from base (docs/model_card.md, "Contrast scenes in pre-training"): colourable kinds
+# named bare as often as not, so a bare noun is not "the thing without a colour"; scenes with up to
+# the env's five objects; contrast scenes spread over the attributes instead of 45% colour cells,
+# with door labels and distractor counts (4% and 1% of uniform cell draws) given their own share.
+BROAD_MIXES: Mapping[str, BroadMix] = MappingProxyType({
+    "base": BroadMix(),
+    "balanced": BroadMix(bare_share=0.6, place_max_objects=5, contrast_weights={
+        "colour": 0.25, "kind": 0.35, "side": 0.1, "height": 0.02, "order": 0.08, "label": 0.1, "distractors": 0.1,
+    }),
+})
+
+
+def broad_mix(name: str) -> BroadMix:
+    if name not in BROAD_MIXES:
+        raise ValueError(f"unknown pre-training mix {name!r}; choose from {sorted(BROAD_MIXES)}")
+    return BROAD_MIXES[name]
+
+
+BASE_MIX = BROAD_MIXES["base"]
 
 
 def _choice(rng: np.random.Generator, items):
@@ -51,14 +109,15 @@ def _pick(rng, n: int, variant: int) -> int:
     return (int(rng.integers(n)) + variant) % n
 
 
-def place_family(rng, variant: int = 0) -> Scene:
-    """Put one of 1-4 distinct objects on a plate / stove / into a box, anywhere on the table."""
+def place_family(rng, variant: int = 0, mix: BroadMix = BASE_MIX) -> Scene:
+    """Put one of 1 … `mix.place_max_objects` distinct objects on a plate / stove / into a box,
+    anywhere on the table."""
     ee = _start(rng)
     lay = Layout(rng, [(ee, 0.05)])
     fkind = _fixture_kind(rng)
     fixture = Fixture(fkind, lay.sample(0.23, (-0.75, 0.75, -0.6, 0.75)), fkind)
     picked: list[tuple[str, str | None]] = []
-    for _ in range(int(rng.integers(1, 5))):
+    for _ in range(int(rng.integers(1, mix.place_max_objects + 1))):
         for _ in range(20):
             o = _random_object(rng)
             if o not in picked:
@@ -68,7 +127,7 @@ def place_family(rng, variant: int = 0) -> Scene:
     objects = []
     for kind, colour in picked:
         # A unique colourable kind is sometimes named without its colour ("put mug on plate").
-        bare = colour is None or (kinds.count(kind) == 1 and rng.random() < 0.3)
+        bare = colour is None or (kinds.count(kind) == 1 and rng.random() < mix.bare_share)
         label = kind if bare else describe(kind, colour)
         objects.append(Obj(kind, colour, lay.sample(KINDS[kind].radius, ANYWHERE), label))
     target = _pick(rng, len(objects), variant)
@@ -76,7 +135,7 @@ def place_family(rng, variant: int = 0) -> Scene:
     return Scene(tuple(objects), (fixture,), (), (), ee, prompt, Goal("place", target, 0), _BOTH, "place")
 
 
-def spatial_object_family(rng, variant: int = 0) -> Scene:
+def spatial_object_family(rng, variant: int = 0, mix: BroadMix = BASE_MIX) -> Scene:
     """Two identical objects side by side (left/right in the third-person image), maybe a distractor."""
     ee = _start(rng)
     lay = Layout(rng, [(ee, 0.05)])
@@ -93,7 +152,7 @@ def spatial_object_family(rng, variant: int = 0) -> Scene:
     return Scene(tuple(objects), (fixture,), (), (), ee, prompt, Goal("place", target, 0), _BOTH, "spatial_object")
 
 
-def side_plate_family(rng, variant: int = 0) -> Scene:
+def side_plate_family(rng, variant: int = 0, mix: BroadMix = BASE_MIX) -> Scene:
     """T6's layout with any object: put it on the left or right plate (wrist camera only)."""
     kind, colour = _random_object(rng)
     label = describe(kind, colour) if colour and rng.random() < 0.5 else kind
@@ -104,7 +163,7 @@ def side_plate_family(rng, variant: int = 0) -> Scene:
                  acted_role="target")
 
 
-def stack_family(rng, variant: int = 0) -> Scene:
+def stack_family(rng, variant: int = 0, mix: BroadMix = BASE_MIX) -> Scene:
     ee = _start(rng)
     lay = Layout(rng, [(ee, 0.05)])
     colours = [COLOURS[i] for i in rng.permutation(len(COLOURS))[: int(rng.integers(2, 4))]]
@@ -118,7 +177,7 @@ def stack_family(rng, variant: int = 0) -> Scene:
     return Scene(tuple(blocks), (), (), (), ee, prompt, Goal("stack", top, base), _BOTH, "stack")
 
 
-def microwave_family(rng, variant: int = 0) -> Scene:
+def microwave_family(rng, variant: int = 0, mix: BroadMix = BASE_MIX) -> Scene:
     bodies, doors, ee = microwave_scene(rng)
     k = _pick(rng, 2, variant)
     prompt = grammar.open_microwave(("lower", "upper")[k])
@@ -126,7 +185,7 @@ def microwave_family(rng, variant: int = 0) -> Scene:
                  acted_role="door")
 
 
-def door_family(rng, variant: int = 0) -> Scene:
+def door_family(rng, variant: int = 0, mix: BroadMix = BASE_MIX) -> Scene:
     """A two-door cabinet with two different food labels; open by label or by side."""
     i, j = rng.permutation(len(ICONS))[:2]
     icons = (ICONS[int(i)], ICONS[int(j)])
@@ -147,27 +206,28 @@ FAMILIES = {
 
 
 def pretrain_scene(rng: np.random.Generator, task_mix: float, variant: int = 0, contrast: float = 0.0,
-                   hold_out: bool = False) -> Scene:
+                   hold_out: bool = False, mix: BroadMix = BASE_MIX) -> Scene:
     """One pre-training scene: a benchmark scene with a random prompt, or a broad family.
 
     `variant` rotates the instruction among the scene's candidates (see the module docstring).
     `contrast`: the share of broad-family scenes drawn from the grammar's contrast cells instead
     (`generalize.contrast_scene`: a look-alike that differs only in one attribute). `hold_out`:
-    a scene that shows a held-out composition (`generalize.HELD_OUT`) is drawn again."""
+    a scene that shows a held-out composition (`generalize.HELD_OUT`) is drawn again. `mix`: how
+    the broad scenes are drawn (`BROAD_MIXES`)."""
     if variant < 0:
         raise ValueError(f"variant must be >= 0, got {variant}")
     if not hold_out:
-        return _draw(rng, task_mix, variant, contrast)
+        return _draw(rng, task_mix, variant, contrast, mix)
     from delock.suites.tabletop.generalize import shows_held_out
 
     for _ in range(100):
-        scene = _draw(rng, task_mix, variant, contrast)
+        scene = _draw(rng, task_mix, variant, contrast, mix)
         if not shows_held_out(scene):
             return scene
     raise RuntimeError("100 pre-training scenes in a row showed a held-out composition")
 
 
-def _draw(rng: np.random.Generator, task_mix: float, variant: int, contrast: float) -> Scene:
+def _draw(rng: np.random.Generator, task_mix: float, variant: int, contrast: float, mix: BroadMix) -> Scene:
     if rng.random() < task_mix:
         task = spec.TASKS[_choice(rng, sorted(spec.TASKS))]
         i = _pick(rng, len(task.prompts), variant)
@@ -177,8 +237,8 @@ def _draw(rng: np.random.Generator, task_mix: float, variant: int, contrast: flo
     if contrast > 0 and rng.random() < contrast:  # no draw at 0: earlier pre-training data stay as they were
         from delock.suites.tabletop.generalize import contrast_scene
 
-        return contrast_scene(rng, variant)
+        return contrast_scene(rng, variant, mix.contrast_weights)
     names = list(FAMILIES)
     weights = np.array([FAMILIES[n][1] for n in names])
     name = names[int(rng.choice(len(names), p=weights / weights.sum()))]
-    return FAMILIES[name][0](rng, variant)
+    return FAMILIES[name][0](rng, variant, mix)
