@@ -75,6 +75,11 @@ BROAD_MIXES: Mapping[str, BroadMix] = MappingProxyType({
     "balanced": BroadMix(bare_share=0.6, place_max_objects=5, contrast_weights={
         "colour": 0.25, "kind": 0.35, "side": 0.1, "height": 0.02, "order": 0.08, "label": 0.1, "distractors": 0.1,
     }),
+    # balanced with more of what it left below the bar: same-colour kinds (told apart by shape
+    # alone) and door labels
+    "shapes": BroadMix(bare_share=0.6, place_max_objects=5, contrast_weights={
+        "colour": 0.2, "kind": 0.4, "side": 0.08, "height": 0.02, "order": 0.05, "label": 0.15, "distractors": 0.1,
+    }),
 })
 
 
