@@ -26,6 +26,7 @@ from __future__ import annotations
 import re
 import zlib
 from dataclasses import dataclass, replace
+from functools import lru_cache
 from typing import Mapping
 
 import numpy as np
@@ -104,16 +105,22 @@ def training_cells() -> list[Cell]:
     return [c for c in cells() if not c.held_out and not mirror(c).held_out]
 
 
+@lru_cache(maxsize=1)
+def _training_pool() -> tuple[tuple[Cell, ...], dict[str, tuple[Cell, ...]]]:
+    """The training cells, and them by attribute (built once: every contrast scene draws from them)."""
+    pool = tuple(training_cells())
+    return pool, {a: tuple(c for c in pool if c.attribute == a) for a in ATTRIBUTES}
+
+
 def draw_training_cell(rng: np.random.Generator, weights: Mapping[str, float] | None = None) -> Cell:
     """A random training cell: uniform over all of them, or, with `weights`, an attribute by its
     weight and then a cell uniformly within it."""
-    pool = training_cells()
+    pool, by_attribute = _training_pool()
     if weights is None:
         return pool[int(rng.integers(len(pool)))]
-    names = [a for a in ATTRIBUTES if weights.get(a, 0) > 0 and any(c.attribute == a for c in pool)]
+    names = [a for a in ATTRIBUTES if weights.get(a, 0) > 0 and by_attribute[a]]
     p = np.array([weights[a] for a in names], dtype=float)
-    attribute = names[int(rng.choice(len(names), p=p / p.sum()))]
-    group = [c for c in pool if c.attribute == attribute]
+    group = by_attribute[names[int(rng.choice(len(names), p=p / p.sum()))]]
     return group[int(rng.integers(len(group)))]
 
 
