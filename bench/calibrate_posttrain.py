@@ -37,7 +37,7 @@ def main() -> None:
     args = ap.parse_args()
     torch.set_num_threads(1)
     base = load_policy(args.base)
-    action_repr = base_metadata(args.base).get("action_repr", "absolute")
+    action_repr = base_metadata(args.base).action_repr
     suite = SuiteConfig(image_size=base.cfg.image_size, action_repr=action_repr)
     recipe = get_recipe(args.recipe)
     total = max(args.checkpoints)

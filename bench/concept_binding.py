@@ -31,7 +31,7 @@ import torch
 
 from delock.backends.tiny import TinyVLA, TinyVLAConfig
 from delock.batches import DatasetBatches
-from delock.data import generate_demos
+from delock.suites.tabletop.demos import generate_demos
 from delock.evaluate import EvalConfig, model_policy, run_condition
 from delock.guidance import GuidanceConfig
 from delock.pretrain import grounded_flow_loss, vocabulary

@@ -45,7 +45,7 @@ def main() -> None:
     args = ap.parse_args()
     torch.set_num_threads(1)
     model = TinyVLA.from_pretrained(args.checkpoint)
-    action_repr = base_metadata(args.checkpoint).get("action_repr", "absolute")
+    action_repr = base_metadata(args.checkpoint).action_repr
     cfg = EvalConfig(trials=args.trials, split=args.split, noise_scale=args.noise_scale)
     suite = suite_config("tabletop", image_size=model.cfg.image_size, action_repr=action_repr)
     modes = [m for m in FAILURE_MODES if m != "door"]

@@ -26,7 +26,7 @@ import torch
 
 from delock.backends.tiny import TinyVLA, TinyVLAConfig
 from delock.batches import observation_from_numpy
-from delock.data import generate_demos
+from delock.suites.tabletop.demos import generate_demos
 from delock.pretrain import vocabulary
 from delock.suites.spec import TASKS
 from delock.suites.tabletop import SuiteConfig

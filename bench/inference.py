@@ -23,7 +23,7 @@ import torch
 from delock.backends.tiny import TinyVLA, TinyVLAConfig
 from delock.guidance import GuidanceConfig
 from delock.policy import Observation, sample_chunk
-from delock.posttrain import GENERALIST
+from delock.backends.tiny.generalist import GENERALIST
 
 
 def main() -> None:

@@ -27,7 +27,7 @@ import numpy as np
 import torch
 
 from delock.backends.tiny import TinyVLA, TinyVLAConfig
-from delock.posttrain import GENERALIST
+from delock.backends.tiny.generalist import GENERALIST
 from delock.serve.client import RemotePolicy
 from delock.serve.engine import ServedPolicy
 

@@ -23,7 +23,7 @@ import time  # noqa: E402
 
 import numpy as np  # noqa: E402
 
-from delock.data import generate_demos  # noqa: E402
+from delock.suites.tabletop.demos import generate_demos  # noqa: E402
 from delock.suites.tabletop import SuiteConfig, TabletopEnv, expert_actions  # noqa: E402
 
 

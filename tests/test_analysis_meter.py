@@ -125,7 +125,7 @@ def test_frames_are_taken_where_the_goals_part():
 
 def test_frames_from_a_demo_dataset_need_no_rollout():
     from delock.analysis.meter import dataset_frames
-    from delock.data import generate_demos
+    from delock.suites.tabletop.demos import generate_demos
 
     suite = SuiteConfig(image_size=16, action_repr="absolute")
     t6 = dataset_frames(generate_demos("T6", 4, seed=1, config=suite), "T6", "novel_right", suite, frames_per_episode=2)

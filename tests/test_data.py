@@ -6,7 +6,9 @@ import numpy as np
 import pytest
 
 from delock import cli
-from delock.data import DemoDataset, GenerateConfig, generate_demos
+from delock.data import DemoDataset
+from delock.demos import GenerateConfig
+from delock.suites.tabletop.demos import generate_demos
 from delock.suites import TASKS
 from delock.suites.tabletop import SuiteConfig, TabletopEnv
 
@@ -126,7 +128,7 @@ def test_generate_config_and_cli(tmp_path, monkeypatch, capsys):
         GenerateConfig()
     with pytest.raises(ValueError, match="unknown suite"):
         GenerateConfig(suite="robosuite", task="T2")
-    with pytest.raises(KeyError, match="unknown task"):
+    with pytest.raises(ValueError, match="unknown task .T9. for the tabletop suite"):
         GenerateConfig(task="T9")
     monkeypatch.chdir(tmp_path)
     cli.main(["data", "generate", "--task", "T5", "--episodes", "3", "--condition", "novel_upper"])

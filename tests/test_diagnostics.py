@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from delock.data import generate_demos
+from delock.suites.tabletop.demos import generate_demos
 from delock.diagnostics import PHASES, chunk_motion, phase_cosines, phase_labels
 from delock.suites.tabletop import SuiteConfig
 

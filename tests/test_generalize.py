@@ -70,7 +70,7 @@ def test_the_scripted_expert_solves_every_cell():
 def _confused_generalist(out):
     """The shipped generalist with the word "red" embedded as "green": it cannot tell them apart."""
     from delock.backends.tiny import TinyVLA
-    from delock.posttrain import GENERALIST
+    from delock.backends.tiny.generalist import GENERALIST
 
     model = TinyVLA.from_pretrained(GENERALIST)
     index = model.tokenizer.index

@@ -4,7 +4,7 @@ import re
 
 import pytest
 
-from delock.data import GenerateConfig
+from delock.demos import GenerateConfig
 from delock.suites import registry, spec
 from delock.suites.libero import scenes
 from delock.suites.libero.config import LiberoConfig
@@ -68,7 +68,7 @@ def test_tabletop_stays_the_default():
     from delock.suites.tabletop import SuiteConfig, TabletopEnv
 
     cfg = registry.suite_config("tabletop", image_size=64)
-    assert isinstance(cfg, SuiteConfig) and registry.suite_of(cfg) == "tabletop"
+    assert isinstance(cfg, SuiteConfig) and registry.suite_of(cfg).name == "tabletop"
     assert isinstance(registry.make_env("T2", 2, cfg), TabletopEnv)
 
 

@@ -57,7 +57,7 @@ def test_unknown_recipe():
 
 def test_post_train_is_deterministic_whatever_ran_before(tmp_path):
     """Two identical LoRA post-trainings give identical weights even if the global RNG moved."""
-    from delock.data import generate_demos
+    from delock.suites.tabletop.demos import generate_demos
     from delock.posttrain import post_train
     from delock.pretrain import vocabulary
     from delock.suites.tabletop import SuiteConfig

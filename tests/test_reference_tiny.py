@@ -31,7 +31,7 @@ STEPS_KEPT = 20  # executed actions kept per trial
 
 def _generalist_chunk() -> list:
     from delock.backends.tiny import TinyVLA
-    from delock.posttrain import GENERALIST
+    from delock.backends.tiny.generalist import GENERALIST
     from delock.suites.spec import TASKS
     from delock.suites.tabletop import SuiteConfig, TabletopEnv
 

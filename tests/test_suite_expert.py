@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from delock.suites import TASKS
-from delock.data import generate_demos
+from delock.suites.tabletop.demos import generate_demos
 from delock.suites.tabletop import SuiteConfig, TabletopEnv, expert_actions
 from delock.suites.tabletop.expert import slip_grip
 

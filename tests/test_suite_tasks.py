@@ -263,7 +263,7 @@ def test_pretrain_variants_keep_the_layout_and_name_another_candidate():
 
 
 def test_pretrain_instructions_record_each_scene_under_two_prompts():
-    from delock.data import generate_demos
+    from delock.suites.tabletop.demos import generate_demos
 
     ds = generate_demos("pretrain", 24, seed=3, config=SuiteConfig(pretrain_instructions=2), batch_size=12)
     starts = np.flatnonzero(ds.frame_index == 0)

@@ -24,7 +24,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
                    "grounding beyond the benchmark's scenes: every attribute, every value pair, confusion matrices"),
     "serve": ("delock.serve.server:ServeConfig:run", "serve a checkpoint to OpenPI clients (websocket, CPG server-side)"),
     "reproduce": ("delock.reproduce:ReproduceConfig:run", "every recipe on every task: tables, results.json, figures"),
-    "data generate": ("delock.data:GenerateConfig:run", "write expert demos: --task T2 --episodes 100, or --pretrain N"),
+    "data generate": ("delock.demos:GenerateConfig:run", "write expert demos: --task T2 --episodes 100, or --pretrain N"),
     "data export-lerobot": ("delock.backends.lerobot.data:ExportConfig:run_export",
                             "write a demo dataset as a LeRobotDataset v3 (needs delock[lerobot])"),
     "lerobot posttrain": ("delock.backends.lerobot.posttrain:LerobotPosttrainConfig:run",
@@ -42,12 +42,6 @@ COMMANDS: dict[str, tuple[str, str]] = {
                         "the analysis figures, probes table and meter-vs-success data of a reproduce run"),
     "probe": ("delock.analysis.commands:ProbeConfig:probe",
               "the appendix probes: invalid prompt, novel object by name, unseen objects"),
-}
-
-
-# Commands whose implementation depends on the suite: (command, --suite value) -> target.
-SUITE_COMMANDS: dict[tuple[str, str], str] = {
-    ("suite show", "libero"): "delock.suites.libero.show:ShowConfig:run",
 }
 
 
@@ -75,6 +69,15 @@ def _usage() -> str:
     return "\n".join(lines)
 
 
+def _group_usage(group: str) -> str:
+    """The sub-commands of a command group (`delock analyze --help`)."""
+    members = {n: d for n, (_, d) in COMMANDS.items() if n.split()[0] == group and " " in n}
+    width = max(len(n) for n in members)
+    lines = [f"usage: delock {group} <command> [flags]     (delock {group} <command> --help for its flags)", "",
+             "commands:"]
+    return "\n".join(lines + [f"  {n.ljust(width)}  {d}" for n, d in sorted(members.items())])
+
+
 def _resolve(argv: list[str]) -> tuple[str, list[str]] | None:
     """Longest registered command name that prefixes argv."""
     for n_words in (2, 1):
@@ -95,16 +98,30 @@ def main(argv: list[str] | None = None) -> None:
         print(f"delock {__version__}")
         return
     found = _resolve(argv)
+    groups = {n.split()[0] for n in COMMANDS if " " in n}
+    if found is None and argv[0] in groups:  # `delock analyze` / `delock analyze --help`
+        print(_group_usage(argv[0]), file=sys.stdout if argv[1:2] in (["-h"], ["--help"]) else sys.stderr)
+        if argv[1:2] in (["-h"], ["--help"]):
+            return
+        raise SystemExit(2)
     if found is None:
         print(f"delock: unknown command {' '.join(argv[:2])!r}\n\n{_usage()}", file=sys.stderr)
         raise SystemExit(2)
     name, rest = found
     target = COMMANDS[name][0]
     suite, rest = _pop_suite(rest)
-    if suite is not None and (name, suite) in SUITE_COMMANDS:  # e.g. `delock suite show --suite libero T5`
-        target = SUITE_COMMANDS[(name, suite)]
-    elif suite is not None and name != "suite show":  # tabletop's show has no --suite flag
-        rest = ["--suite", suite, *rest]
+    if suite is not None:
+        from delock.suites.registry import get_suite
+
+        try:
+            commands = get_suite(suite).commands
+        except ValueError as err:
+            print(f"delock {name}: {err}", file=sys.stderr)
+            raise SystemExit(2) from None
+        if name in commands:  # a suite's own implementation, e.g. `delock suite show --suite libero T5`
+            target = commands[name]
+        else:
+            rest = ["--suite", suite, *rest]
     module_name, config_name, func_name = target.split(":")
     module = importlib.import_module(module_name)
     config = tyro.cli(getattr(module, config_name), args=rest, prog=f"delock {name}",

@@ -82,15 +82,14 @@ def run(cfg: DiagnoseConfig) -> dict:
 
     from delock.backends.tiny import TinyVLA
     from delock.batches import observation_from_numpy
-    from delock.data import generate_demos
     from delock.policy import sample_chunk
-    from delock.posttrain import base_metadata
-    from delock.suites.tabletop import SuiteConfig
+    from delock.run import checkpoint_record
+    from delock.suites.tabletop.suite import TABLETOP
 
     torch.set_num_threads(cfg.threads)
     model = TinyVLA.from_pretrained(cfg.checkpoint)
-    action_repr = base_metadata(cfg.checkpoint).get("action_repr", "absolute")
-    data = generate_demos(cfg.source, cfg.episodes, cfg.seed, SuiteConfig(action_repr=action_repr))
+    action_repr = checkpoint_record(cfg.checkpoint).action_repr
+    data = TABLETOP.generate_demos(cfg.source, cfg.episodes, cfg.seed, TABLETOP.config(action_repr=action_repr))
     batch = data.sample_batch(np.random.default_rng(cfg.seed), cfg.frames, horizon=model.horizon, action_repr=action_repr)
 
     def predict(b: dict) -> np.ndarray:

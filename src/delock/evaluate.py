@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import math
 from collections import Counter
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -18,19 +18,17 @@ from typing import Any, Literal
 import numpy as np
 import torch
 
-from delock.batches import observation_from_numpy
-from delock.checkpoint import atomic_write_json, read_json
+from delock.backends.base import ChunkPolicy, ChunkSampler, chunk_policy
+from delock.checkpoint import atomic_write_json
 from delock.guidance import GuidanceConfig
-from delock.policy import FlowVLA, sample_chunk
+from delock.policy import FlowVLA
+from delock.run import LoadedRun, RunRecord, read_record
+from delock.run import load_run as load_any_run
+from delock.suites.registry import DEFAULT_SUITE, get_suite, suite_of
 
 SPLIT_OFFSETS = {"validation": 500_000, "test": 900_000}
 DEFAULT_SCALES = (1.0, 1.25, 1.5, 2.0, 3.0)
-# The embedded suite samples from the noise's mean: chosen on its validation seeds (the generalist
-# 929 of 950 at 0, 919 at 0.5, 895 at 1; docs/model_card.md). Other suites keep pi0's scale 1.
-SUITE_NOISE_SCALES = {"tabletop": 0.0}
 
-# (observation dict, prompts, step) -> (N, horizon, action_dim) numpy chunk
-ChunkPolicy = Callable[[dict, Sequence[str], int], np.ndarray]
 # (env, live rows) -> None: called once after reset and after every env step, to read the
 # simulator's true state during a rollout (e.g. delock.suites.tabletop.failures.GraspWatch)
 RolloutObserver = Callable[[Any, np.ndarray], None]
@@ -45,7 +43,7 @@ class EvalConfig:
     noise_seed: int = 0
     # The sampler's starting noise is noise_scale · N(0, I): 1 is pi0's sampling; 0 starts every
     # chunk's flow at the noise distribution's mean (deterministic given the observation).
-    # None: the suite's own (`SUITE_NOISE_SCALES`, else 1).
+    # None: the suite's own (`Suite.noise_scale`: 0 on the tabletop suite, pi0's 1 on LIBERO).
     noise_scale: float | None = None
 
     def __post_init__(self) -> None:
@@ -60,7 +58,7 @@ class EvalConfig:
 
     def noise_scale_for(self, suite: str) -> float:
         """The starting-noise scale this evaluation samples at on `suite`."""
-        return self.noise_scale if self.noise_scale is not None else SUITE_NOISE_SCALES.get(suite, 1.0)
+        return self.noise_scale if self.noise_scale is not None else get_suite(suite).noise_scale
 
     def seeds(self) -> list[int]:
         return [SPLIT_OFFSETS[self.split] + i for i in range(self.trials)]
@@ -111,19 +109,17 @@ class ConditionResult:
 
 def model_policy(model: FlowVLA, guidance: GuidanceConfig, flow_steps: int = 10, noise_seed: int = 0,
                  noise_scale: float = 1.0) -> ChunkPolicy:
-    """A chunk policy from a FlowVLA; guidance is skipped for rows whose prompt is the negative.
-    Each chunk starts from noise_scale · N(0, I) drawn from (noise_seed, step) (`EvalConfig`)."""
+    """A chunk policy from a tiny-VLA model (`backends.base.chunk_policy` over its `TinySampler`)."""
+    return chunk_policy(as_sampler(model), guidance, flow_steps, noise_seed, noise_scale)
 
-    def act(obs: dict, prompts: Sequence[str], step: int) -> np.ndarray:
-        o = observation_from_numpy(obs)
-        g = torch.Generator().manual_seed(noise_seed * 1_000_003 + step)
-        noise = torch.randn(o.batch_size, model.horizon, model.action_dim, generator=g) * noise_scale
-        # When τ⁺ = τ⁻ (in-distribution, OOD location) CPG is exactly plain sampling: skip it.
-        same = all(p in guidance.negative_prompts for p in prompts)
-        use = None if guidance.never_active or same else guidance
-        return sample_chunk(model, o, list(prompts), use, noise=noise, num_steps=flow_steps).numpy()
 
-    return act
+def as_sampler(policy) -> ChunkSampler:
+    """A backend's sampler as it is; a bare tiny-VLA model wrapped in its `TinySampler`."""
+    if isinstance(policy, ChunkSampler):
+        return policy
+    from delock.backends.tiny.backend import TinySampler
+
+    return TinySampler(policy)
 
 
 @dataclass(frozen=True)
@@ -180,10 +176,8 @@ def run_condition(policy: ChunkPolicy, task: str, condition, suite_config, cfg: 
                   observer: RolloutObserver | None = None) -> ConditionResult:
     """Roll out `cfg.trials` episodes of one (task, condition) in one vectorized env; `observer`
     sees the env after reset and after every step (rows still running marked live)."""
-    from delock.suites.registry import make_env
-
     seeds = cfg.seeds()
-    env = make_env(task, len(seeds), suite_config)  # the suite the config belongs to (tabletop, libero)
+    env = suite_of(suite_config).make_env(task, len(seeds), suite_config)  # the suite the config belongs to
     obs = env.reset(seeds, condition=condition)
     out = roll_out(policy, env, obs, cfg, keep_trajectories, observer)
     if hasattr(env, "close"):  # LIBERO: stop the simulator processes
@@ -202,53 +196,36 @@ def run_condition(policy: ChunkPolicy, task: str, condition, suite_config, cfg: 
 # ---- a post-trained run ---------------------------------------------------------------------
 
 
-def load_run(run_dir: str | Path):
-    from delock.backends.tiny import TinyVLA
-
-    run_dir = Path(run_dir)
-    meta = read_json(run_dir / "metadata.json")
-    if _is_lerobot(meta):  # a `delock lerobot posttrain` run (needs delock[lerobot])
-        from delock.backends.lerobot.evaluate import load_lerobot_run, suite_metadata
-
-        meta = suite_metadata(meta)
-        return load_lerobot_run(run_dir, meta), meta
-    return TinyVLA.from_pretrained(run_dir / "model"), meta
+def load_run(run_dir: str | Path) -> LoadedRun:
+    """A run for evaluation: its sampler and record (`run.load_run`); a clear error when the run
+    records no task of a suite (a LeRobot run trained on a dataset `delock data export-lerobot`
+    did not write)."""
+    if read_record(run_dir).task is None:  # checked before any weights load
+        raise ValueError(f"{run_dir}: the run records no embedded-suite task: `delock eval` rolls out runs trained "
+                         "on one task of a suite (a LeRobot run: on a `delock data export-lerobot` dataset of one task)")
+    return load_any_run(run_dir)
 
 
-def _is_lerobot(meta: dict) -> bool:
-    return str(meta.get("backend", "")).startswith("lerobot-")
-
-
-def _chunk_policy(model, meta: dict, guidance: GuidanceConfig, cfg: EvalConfig) -> tuple[ChunkPolicy, int]:
-    """The chunk policy of a loaded run and the camera image size it was trained on."""
-    noise_scale = cfg.noise_scale_for(meta.get("suite", "tabletop"))
-    if _is_lerobot(meta):
-        from delock.backends.lerobot.evaluate import lerobot_chunk_policy
-
-        return lerobot_chunk_policy(model, guidance, cfg.flow_steps, cfg.noise_seed, noise_scale), model.image_size
-    return (model_policy(model, guidance, flow_steps=cfg.flow_steps, noise_seed=cfg.noise_seed, noise_scale=noise_scale),
-            model.cfg.image_size)
-
-
-def evaluate_policy(model, meta: dict, cfg: EvalConfig, guidance_scale: float = 1.0,
+def evaluate_policy(policy, record: RunRecord | Mapping[str, Any], cfg: EvalConfig, guidance_scale: float = 1.0,
                     conditions: Sequence[str] | None = None, interval: tuple[float, float] = (0.0, 1.0),
                     rescale: float = 0.0, keep_trajectories: bool = False) -> list[ConditionResult]:
-    """Every condition of the run's task (or the named ones) at one guidance scale."""
+    """Every condition of the run's task (or the named ones) at one guidance scale. `policy` is a
+    backend's sampler (or a tiny-VLA model); `record` the run's record (or its metadata JSON)."""
     from delock.suites.spec import TASKS
-    from delock.suites.tabletop import SuiteConfig
 
-    spec = TASKS[meta["task"]]
-    guidance = GuidanceConfig(scale=guidance_scale, negative_prompts=tuple(meta["negative_prompts"]), interval=interval,
+    record = as_record(record)
+    spec = TASKS[record.task]
+    sampler = as_sampler(policy)
+    guidance = GuidanceConfig(scale=guidance_scale, negative_prompts=record.negative_prompts, interval=interval,
                               rescale=rescale)
-    policy, image_size = _chunk_policy(model, meta, guidance, cfg)
-    if meta.get("suite", "tabletop") == "tabletop":
-        suite = SuiteConfig(image_size=image_size, action_repr=meta["action_repr"])
-    else:
-        from delock.suites.registry import suite_config
-
-        suite = suite_config(meta["suite"], image_size=image_size, action_repr=meta["action_repr"])
+    act = chunk_policy(sampler, guidance, cfg.flow_steps, cfg.noise_seed, cfg.noise_scale_for(record.suite))
+    suite = get_suite(record.suite).config(image_size=sampler.image_size, action_repr=record.action_repr)
     chosen = spec.conditions() if conditions is None else [spec.condition(c) for c in conditions]
-    return [run_condition(policy, spec.id, c, suite, cfg, guidance_scale, keep_trajectories) for c in chosen]
+    return [run_condition(act, spec.id, c, suite, cfg, guidance_scale, keep_trajectories) for c in chosen]
+
+
+def as_record(record: RunRecord | Mapping[str, Any]) -> RunRecord:
+    return record if isinstance(record, RunRecord) else RunRecord.from_json(record)
 
 
 def novel_conditions(task: str) -> list[str]:
@@ -257,9 +234,11 @@ def novel_conditions(task: str) -> list[str]:
     return [c.name for c in TASKS[task].conditions() if c.is_novel]
 
 
-def sweep_guidance(model, meta: dict, scales: Sequence[float], trials: int) -> dict[float, float]:
+def sweep_guidance(model, meta: RunRecord | Mapping[str, Any], scales: Sequence[float],
+                   trials: int) -> dict[float, float]:
     """Validation success on the novel prompts for each w (w only acts when τ⁺ ≠ τ⁻)."""
-    names = novel_conditions(meta["task"])
+    meta = as_record(meta)
+    names = novel_conditions(meta.task)
     if not names:
         return {}
     cfg = EvalConfig(trials=trials, split="validation")
@@ -286,7 +265,7 @@ class EvalRunConfig:
     threads: int = 1
     remote: str | None = None             # ws://host:port of `delock serve`: the policy runs there, the suite here
     task: str | None = None               # with --remote: the task (default: the server checkpoint's)
-    suite: str | None = None              # tabletop or libero (default: the run's recorded suite)
+    suite: str | None = None              # tabletop or libero (default: the run's recorded suite; --remote: tabletop)
     noise_scale: float | None = None      # the sampler's starting noise scale (None: the suite's; `EvalConfig`)
 
 
@@ -296,17 +275,17 @@ def run(cfg: EvalRunConfig) -> dict:
         return run_remote(cfg)
     if cfg.run is None:
         raise ValueError("pass --run <run directory> (or --remote ws://host:port)")
-    model, meta = load_run(cfg.run)
+    model, record = load_run(cfg.run)
     if cfg.suite is not None:
-        meta = dict(meta, suite=cfg.suite)
+        record = record.replace(suite=cfg.suite)
     w = cfg.guidance_scale
     if w is None:
-        w = float(meta.get("guidance_scale", 1.0))
-    results = evaluate_policy(model, meta, EvalConfig(trials=cfg.trials, split=cfg.split, noise_scale=cfg.noise_scale), w)
+        w = float(record.get("guidance_scale", 1.0))
+    results = evaluate_policy(model, record, EvalConfig(trials=cfg.trials, split=cfg.split, noise_scale=cfg.noise_scale), w)
     report = {"run": str(cfg.run), "guidance_scale": w, "split": cfg.split,
               "conditions": [r.to_dict() for r in results]}
     atomic_write_json(Path(cfg.run) / f"eval_{cfg.split}_w{w:g}.json", report)
-    _print_results(meta["task"], results)
+    _print_results(record.task, results)
     return report
 
 
@@ -319,19 +298,22 @@ def run_remote(cfg: EvalRunConfig) -> dict:
     """
     from delock.serve.client import remote_policy
     from delock.suites.spec import TASKS
-    from delock.suites.tabletop import SuiteConfig
 
-    noise_scale = EvalConfig(noise_scale=cfg.noise_scale).noise_scale_for("tabletop")  # sent with every request
+    suite = get_suite(cfg.suite or DEFAULT_SUITE)  # the suite runs here, whatever the server serves
+    suite.check_available()
+    noise_scale = EvalConfig(noise_scale=cfg.noise_scale).noise_scale_for(suite.name)  # sent with every request
     with remote_policy(cfg.remote, guidance_scale=cfg.guidance_scale, noise_scale=noise_scale) as policy:
         meta = policy.metadata
         task = cfg.task or meta.get("task")
-        if task not in TASKS:
-            raise ValueError(f"the server's checkpoint records no known task ({task!r}); pass --task")
+        if task not in suite.tasks():
+            raise ValueError(f"the server's checkpoint records no task of the {suite.name} suite ({task!r}); "
+                             f"pass --task, one of {list(suite.tasks())}")
         w = policy.effective_guidance_scale
-        suite = SuiteConfig(image_size=meta["image_size"], action_repr=meta["action_repr"])
+        suite_config = suite.config(image_size=meta["image_size"], action_repr=meta["action_repr"])
         eval_cfg = EvalConfig(trials=cfg.trials, split=cfg.split, noise_scale=noise_scale)
-        results = [run_condition(policy, task, c, suite, eval_cfg, w) for c in TASKS[task].conditions()]
-    report = {"remote": cfg.remote, "checkpoint": meta.get("checkpoint"), "task": task, "guidance_scale": w,
+        results = [run_condition(policy, task, c, suite_config, eval_cfg, w) for c in TASKS[task].conditions()]
+    report = {"remote": cfg.remote, "checkpoint": meta.get("checkpoint"), "suite": suite.name, "task": task,
+              "guidance_scale": w,
               "negative_prompts": meta.get("negative_prompts"), "split": cfg.split,
               "conditions": [r.to_dict() for r in results]}
     atomic_write_json(Path(cfg.run or "runs/remote") / f"eval_remote_{task}_{cfg.split}_w{w:g}.json", report)
@@ -346,15 +328,15 @@ def _print_results(task: str, results: Sequence[ConditionResult]) -> None:
 
 
 def evaluate_all_tasks(model, action_repr: str, cfg: EvalConfig, tasks: Sequence[str] | None = None,
-                       suite: str = "tabletop") -> list[ConditionResult]:
+                       suite: str = DEFAULT_SUITE) -> list[ConditionResult]:
     """A model with no post-training (e.g. the generalist) on every condition of every task of a suite."""
-    from delock.suites.registry import suite_tasks
     from delock.suites.spec import TASKS
 
     out: list[ConditionResult] = []
-    for task in tasks or list(suite_tasks(suite)):
-        meta = {"task": task, "negative_prompts": [TASKS[task].train_prompt], "action_repr": action_repr, "suite": suite}
-        out += evaluate_policy(model, meta, cfg)
+    for task in tasks or list(get_suite(suite).tasks()):
+        record = RunRecord(kind="generalist", task=task, negative_prompts=(TASKS[task].train_prompt,),
+                           action_repr=action_repr, suite=suite)
+        out += evaluate_policy(model, record, cfg)
     return out
 
 
@@ -374,13 +356,16 @@ class QualityConfig:
 
 def quality(cfg: QualityConfig) -> list[ConditionResult]:
     from delock.backends.tiny import TinyVLA
-    from delock.posttrain import GENERALIST, base_metadata
+    from delock.backends.tiny.generalist import GENERALIST
+    from delock.run import checkpoint_record
 
     torch.set_num_threads(cfg.threads)
     path = Path(cfg.checkpoint or GENERALIST)
     model = TinyVLA.from_pretrained(path)
     eval_cfg = EvalConfig(trials=cfg.trials, split=cfg.split, noise_scale=cfg.noise_scale, execute_steps=cfg.execute_steps)
-    results = evaluate_all_tasks(model, base_metadata(path).get("action_repr", "absolute"), eval_cfg)
+    record = checkpoint_record(path)
+    suite = record.suite
+    results = evaluate_all_tasks(model, record.action_repr, eval_cfg, suite=suite)
     print(f"| task | condition | prompt | success | 95% interval | meets {cfg.bar:.0%} |\n|---|---|---|---|---|---|")
     for r in results:
         lo, hi = r.interval
@@ -391,7 +376,7 @@ def quality(cfg: QualityConfig) -> list[ConditionResult]:
     if cfg.out:
         label = str(cfg.checkpoint) if cfg.checkpoint else "delock/assets/generalist (shipped)"
         atomic_write_json(Path(cfg.out), {"checkpoint": label, "trials": cfg.trials, "split": cfg.split,
-                                          "noise_scale": eval_cfg.noise_scale_for("tabletop"),
+                                          "noise_scale": eval_cfg.noise_scale_for(suite),
                                           "execute_steps": cfg.execute_steps,
                                           "conditions": [r.to_dict(with_trials=False) for r in results]})
     return results

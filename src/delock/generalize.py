@@ -26,6 +26,7 @@ from delock.checkpoint import atomic_write_bytes, atomic_write_json, read_json
 from delock.evaluate import EvalConfig, model_policy, roll_out, wilson_interval
 from delock.guidance import GuidanceConfig
 from delock.suites.tabletop.generalize import ATTRIBUTES, SPLIT_SALTS, Cell, cell_scene, cells, scene_rng
+from delock.suites.tabletop.suite import TABLETOP
 
 NOTHING = "nothing"
 
@@ -190,14 +191,14 @@ def checkpoint_policy(checkpoint: Path | None, eval_cfg: EvalConfig):
     """A tiny-backend checkpoint (default: the shipped generalist) as a plain chunk policy, and the
     suite config it was trained for (its image size and action representation)."""
     from delock.backends.tiny import TinyVLA
-    from delock.posttrain import GENERALIST, base_metadata
-    from delock.suites.tabletop import SuiteConfig
+    from delock.backends.tiny.generalist import GENERALIST
+    from delock.run import checkpoint_record
 
     path = Path(checkpoint or GENERALIST)
     model = TinyVLA.from_pretrained(path)
-    suite = SuiteConfig(image_size=model.cfg.image_size, action_repr=base_metadata(path).get("action_repr", "absolute"))
+    suite = TABLETOP.config(image_size=model.cfg.image_size, action_repr=checkpoint_record(path).action_repr)
     policy = model_policy(model, GuidanceConfig(), flow_steps=eval_cfg.flow_steps, noise_seed=eval_cfg.noise_seed,
-                          noise_scale=eval_cfg.noise_scale_for("tabletop"))
+                          noise_scale=eval_cfg.noise_scale_for(TABLETOP.name))
     return policy, suite
 
 
@@ -208,7 +209,7 @@ def run(cfg: GeneralizeConfig) -> dict:
     out = Path(cfg.out)
     (out / "parts").mkdir(parents=True, exist_ok=True)
     label = str(cfg.checkpoint) if cfg.checkpoint else "delock/assets/generalist (shipped)"
-    identity = {"checkpoint": label, "trials": cfg.trials, "split": cfg.split, "noise_scale": eval_cfg.noise_scale_for("tabletop"),
+    identity = {"checkpoint": label, "trials": cfg.trials, "split": cfg.split, "noise_scale": eval_cfg.noise_scale_for(TABLETOP.name),
                 "execute_steps": cfg.execute_steps}
     parts: dict[str, list[CellResult]] = {}
     for attr in cfg.attributes:

@@ -16,13 +16,15 @@ from pathlib import Path
 import torch
 
 from delock.backends.tiny import TinyVLA
+from delock.backends.tiny.generalist import GENERALIST, shipped_generalist
 from delock.batches import DatasetBatches
-from delock.checkpoint import CheckpointError, atomic_write_json, read_json, save_tensors
+from delock.backends.tiny.backend import TINY
+from delock.checkpoint import CheckpointError, save_tensors
 from delock.lora import lora_state_dict, merged_state_dict
 from delock.recipes import Recipe, get_recipe, prepare
+from delock.run import SCHEMA_VERSION, RunRecord, checkpoint_record, write_record
+from delock.suites.registry import DEFAULT_SUITE, get_suite, suite_of
 from delock.train import TrainConfig, plot_loss_curve, train
-
-GENERALIST = Path(__file__).parent / "assets" / "generalist"
 
 # Post-training defaults: the benchmark's heavy post-training (lr near the pre-training one,
 # many epochs over 100 demos). From bench/calibrate_posttrain.py: lock-in is complete from 250 steps;
@@ -38,7 +40,7 @@ class PosttrainConfig:
 
     task: str = "T6"
     recipe: str = "delock"
-    suite: str = "tabletop"        # tabletop or libero (LIBERO needs --base: no LIBERO generalist is shipped)
+    suite: str = DEFAULT_SUITE     # tabletop or libero (LIBERO needs --base: no LIBERO generalist is shipped)
     base: Path = GENERALIST
     out: Path | None = None        # default: runs/<task>-<recipe>-s<seed>
     demos: int = 100
@@ -61,41 +63,38 @@ def load_policy(path: str | Path) -> TinyVLA:
     return TinyVLA.from_pretrained(Path(path))
 
 
-def base_metadata(base: Path) -> dict:
-    meta_path = Path(base) / "metadata.json"
-    return read_json(meta_path) if meta_path.exists() else {}
+def base_metadata(base: Path) -> RunRecord:
+    """The base checkpoint's record (`run.checkpoint_record`)."""
+    return checkpoint_record(base)
 
 
 def task_datasets(recipe: Recipe, task: str, demos: int, seed: int, suite_config) -> list:
     """The post-training data: the trained prompt only, or (reference) every condition of the scene.
     The suite config's type picks the suite's generator (tabletop or LIBERO)."""
-    from delock.suites import registry
     from delock.suites.spec import TASKS
 
-    suite = registry.suite_of(suite_config)
+    suite = suite_of(suite_config)
     if not recipe.broad_data:
-        return [registry.generate_demos(suite, task, demos, seed, suite_config)]
-    return [registry.generate_demos(suite, task, demos, seed + 1000 * i, suite_config, condition=c)
+        return [suite.generate_demos(task, demos, seed, suite_config)]
+    return [suite.generate_demos(task, demos, seed + 1000 * i, suite_config, condition=c)
             for i, c in enumerate(TASKS[task].conditions())]
 
 
 def check_base(suite: str, base_path: Path | None) -> None:
     """Only the tabletop suite has a shipped generalist; other suites need one passed as --base."""
-    if suite != "tabletop" and (base_path is None or Path(base_path) == GENERALIST):
+    get_suite(suite)
+    shipped = shipped_generalist(suite)
+    if (base_path is None or Path(base_path) == GENERALIST) and shipped != GENERALIST:
         raise ValueError(f"no {suite} generalist is shipped (the bundled one is the tabletop suite's): "
                          f"pre-train one with `delock pretrain --suite {suite}` and pass its model/ as --base")
 
 
-def suite_config_for(suite: str, base: TinyVLA, base_meta: dict, base_path: Path, sim_workers: int = 2):
+def suite_config_for(suite: str, base: TinyVLA, base_record: RunRecord, base_path: Path, sim_workers: int = 2):
     """The suite config a post-training run of `base` uses; a clear error if the base is not of that suite."""
-    from delock.suites import registry
-
-    made_for = base_meta.get("suite", "tabletop")
-    if made_for != suite:
-        raise ValueError(f"the base {base_path} was pre-trained on the {made_for} suite, not {suite}")
-    action_repr = base_meta.get("action_repr", "absolute")
-    extra = {"workers": sim_workers} if suite == "libero" else {}
-    return registry.suite_config(suite, image_size=base.cfg.image_size, action_repr=action_repr, **extra)
+    if base_record.suite != suite:
+        raise ValueError(f"the base {base_path} was pre-trained on the {base_record.suite} suite, not {suite}")
+    return get_suite(suite).config(image_size=base.cfg.image_size, action_repr=base_record.action_repr,
+                                   sim_workers=sim_workers)
 
 
 def post_train(recipe: Recipe, base: TinyVLA, datasets: list, train_cfg: TrainConfig, run_dir: Path,
@@ -127,18 +126,18 @@ def post_train(recipe: Recipe, base: TinyVLA, datasets: list, train_cfg: TrainCo
     meta = {**metadata, "recipe": recipe.name, "train": dataclasses.asdict(train_cfg), "action_repr": action_repr}
     if anchor is not None:
         meta["vision_drift"] = anchor.stats()["total"]
-    policy.eval().save_pretrained(run_dir / "model", metadata=meta)
-    atomic_write_json(run_dir / "metadata.json", meta)
+    record = RunRecord.from_json({**meta, "schema": SCHEMA_VERSION, "backend": TINY.name, "kind": "posttrain"})
+    policy.eval().save_pretrained(run_dir / "model", metadata=record.to_json())
+    write_record(run_dir, record)
     plot_loss_curve(run_dir)
     return policy
 
 
 def run(cfg: PosttrainConfig) -> Path:
-    from delock.suites.registry import suite_tasks
     from delock.suites.spec import TASKS
 
     torch.set_num_threads(cfg.threads)
-    tasks = suite_tasks(cfg.suite)
+    tasks = get_suite(cfg.suite).tasks()
     if cfg.task not in tasks:
         raise ValueError(f"unknown task {cfg.task!r} for the {cfg.suite} suite; choose from {sorted(tasks)}")
     recipe = get_recipe(cfg.recipe)
@@ -146,9 +145,9 @@ def run(cfg: PosttrainConfig) -> Path:
     if not (Path(cfg.base) / "config.json").exists():
         raise CheckpointError(f"no generalist checkpoint at {cfg.base}")
     base = load_policy(cfg.base)
-    bmeta = base_metadata(cfg.base)
-    action_repr = bmeta.get("action_repr", "absolute")
-    suite_config = suite_config_for(cfg.suite, base, bmeta, cfg.base, cfg.sim_workers)
+    base_record = base_metadata(cfg.base)
+    action_repr = base_record.action_repr
+    suite_config = suite_config_for(cfg.suite, base, base_record, cfg.base, cfg.sim_workers)
     spec = TASKS[cfg.task]
     train_cfg = TrainConfig(steps=cfg.steps, batch_size=cfg.batch_size, lr=cfg.lr, seed=cfg.seed,
                             anchor_lambda=cfg.lam if recipe.vision == "anchored" else 0.0,

@@ -36,14 +36,22 @@ import torch
 
 from delock.backends.tiny import TinyVLA, TinyVLAConfig
 from delock.batches import DatasetBatches
+from delock.run import RunRecord
+from delock.suites.registry import DEFAULT_SUITE, SUITES, get_suite
 from delock.train import TrainConfig, plot_loss_curve, train
+
+
+# The suite-specific options of PretrainConfig and their defaults (a suite that does not list an
+# option in its `pretrain_options` refuses a value other than the default).
+SUITE_OPTION_DEFAULTS = {"instructions_per_scene": 1, "recovery_share": 0.0, "grip_timing": "arrive",
+                         "contrast_share": 0.0, "hold_out": False, "broad_mix": "base"}
 
 
 @dataclass(frozen=True)
 class PretrainConfig:
     """Pre-train the tiny generalist VLA."""
 
-    suite: Literal["tabletop", "libero"] = "tabletop"
+    suite: str = DEFAULT_SUITE     # tabletop or libero (suites.registry.SUITES)
     episodes: int = 6000
     data_seed: int = 0
     steps: int = 36000
@@ -93,22 +101,21 @@ class PretrainConfig:
             raise ValueError(f"first_frame_share must be in [0, 1], got {self.first_frame_share}")
         if not 0.0 <= self.grip_frame_share <= 1.0 - self.first_frame_share:
             raise ValueError(f"grip_frame_share must be in [0, 1 - first_frame_share], got {self.grip_frame_share}")
+        suite = get_suite(self.suite)
         if self.instructions_per_scene is None:  # resolved here, so the checkpoint's metadata records it
-            object.__setattr__(self, "instructions_per_scene", 2 if self.suite == "tabletop" else 1)
+            object.__setattr__(self, "instructions_per_scene", suite.default_instructions_per_scene)
         if not 1 <= self.instructions_per_scene <= 4:
             raise ValueError(f"instructions_per_scene must be in [1, 4], got {self.instructions_per_scene}")
-        if self.suite != "tabletop" and self.instructions_per_scene != 1:
-            raise ValueError("instructions_per_scene applies to the tabletop suite only")
         if not 0.0 <= self.recovery_share <= 1.0:
             raise ValueError(f"recovery_share must be in [0, 1], got {self.recovery_share}")
-        if self.suite != "tabletop" and self.recovery_share > 0:
-            raise ValueError("recovery_share applies to the tabletop suite only")
-        if self.suite != "tabletop" and self.grip_timing != "arrive":
-            raise ValueError("grip_timing applies to the tabletop suite only")
         if not 0.0 <= self.contrast_share <= 1.0:
             raise ValueError(f"contrast_share must be in [0, 1], got {self.contrast_share}")
-        if self.suite != "tabletop" and (self.contrast_share > 0 or self.hold_out or self.broad_mix != "base"):
-            raise ValueError("contrast_share, hold_out and broad_mix apply to the tabletop suite only")
+        unsupported = [k for k, default in SUITE_OPTION_DEFAULTS.items()
+                       if k not in suite.pretrain_options and getattr(self, k) != default]
+        if unsupported:
+            owners = [s.name for s in SUITES.values() if all(k in s.pretrain_options for k in unsupported)]
+            raise ValueError(f"{', '.join(unsupported)} apply to the {' / '.join(owners) or 'no'} suite only, "
+                             f"not {self.suite}")
         if self.stem_channels is not None and any(c < 1 for c in self.stem_channels):
             raise ValueError(f"stem_channels must be positive, got {self.stem_channels}")
         if self.token_merge is not None and self.token_merge < 1:
@@ -174,18 +181,15 @@ def run(cfg: PretrainConfig) -> Path:
         return launch(cfg)
     from accelerate import PartialState
 
-    from delock.suites import registry
-
     torch.set_num_threads(cfg.threads)
     torch.manual_seed(cfg.seed)
     t0 = time.time()
-    extra = ({"workers": cfg.sim_workers} if cfg.suite == "libero"
-             else {"pretrain_instructions": cfg.instructions_per_scene, "pretrain_recovery": cfg.recovery_share,
-                   "grip_timing": cfg.grip_timing, "pretrain_contrast": cfg.contrast_share,
-                   "pretrain_hold_out": cfg.hold_out, "pretrain_mix": cfg.broad_mix})
-    suite_config = registry.suite_config(cfg.suite, image_size=cfg.image_size, action_repr=cfg.action_repr, **extra)
+    suite = get_suite(cfg.suite)
+    options = {field: getattr(cfg, option) for option, field in suite.pretrain_options.items()}
+    suite_config = suite.config(image_size=cfg.image_size, action_repr=cfg.action_repr, sim_workers=cfg.sim_workers,
+                                **options)
     print(f"generating {cfg.episodes} {cfg.suite} pre-training episodes (seed {cfg.data_seed}) ...")
-    data = registry.generate_demos(cfg.suite, "pretrain", cfg.episodes, cfg.data_seed, suite_config)
+    data = suite.generate_demos("pretrain", cfg.episodes, cfg.data_seed, suite_config)
     t_data = time.time() - t0
     print(f"  {data.num_frames} frames in {t_data:.0f}s")
     words = vocabulary(data.prompts)
@@ -213,10 +217,7 @@ def run(cfg: PretrainConfig) -> Path:
                              first_frame_share=cfg.first_frame_share, grip_frame_share=cfg.grip_frame_share)
     train(model, batches, train_cfg, out, **loss)
     wall = time.time() - t0
-    meta = {
-        "kind": "generalist",
-        "suite": cfg.suite,
-        "action_repr": cfg.action_repr,
+    record = RunRecord(kind="generalist", suite=cfg.suite, action_repr=cfg.action_repr, extra={
         "pretrain": {k: str(v) if isinstance(v, Path) else v for k, v in asdict(cfg).items()},
         "frames": data.num_frames,
         "data_seconds": round(t_data, 1),
@@ -225,9 +226,9 @@ def run(cfg: PretrainConfig) -> Path:
         "date": time.strftime("%Y-%m-%d"),
         "parameters": sum(p.numel() for p in model.parameters()),
         "processes": PartialState().num_processes,
-    }
+    })
     if PartialState().is_main_process:  # under accelerate launch / torchrun every process gets here
-        model.eval().save_pretrained(out / "model", metadata=meta)
+        model.eval().save_pretrained(out / "model", metadata=record.to_json())
         plot_loss_curve(out)
         print(f"saved {out / 'model'} after {wall / 60:.1f} min")
     return out / "model"

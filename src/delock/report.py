@@ -15,6 +15,7 @@ from pathlib import Path
 
 from delock.analysis.plots import pyplot
 from delock.checkpoint import atomic_write_bytes, atomic_write_json
+from delock.suites.registry import DEFAULT_SUITE
 
 RECIPE_ORDER = ("pretrained", "sft", "retain", "spatial_forcing", "generalist_reference", "no_vis_anchor",
                 "frozen_vis", "delock_no_cpg", "delock")
@@ -154,8 +155,8 @@ def write_report(out: Path, cfg, wall_seconds: float | None = None) -> str:
     # Only the run's tasks: a narrowed, resumed run keeps the generalist's results of every task.
     cells = {k: v for k, v in collect(jobs).items() if k[1] in cfg.tasks}
     label = "QUICK (reduced: fewer tasks, recipes, steps and trials; not the headline numbers)" if cfg.quick else "full"
-    suite = getattr(cfg, "suite", "tabletop")
-    if suite != "tabletop":  # the tables of another suite say so in their title
+    suite = getattr(cfg, "suite", DEFAULT_SUITE)
+    if suite != DEFAULT_SUITE:  # the tables of another suite say so in their title
         label += f", {suite} suite"
     header = (f"# delock reproduce — {label}\n\n"
               f"date {time.strftime('%Y-%m-%d')}, {cfg.seeds} training seed(s), {cfg.trials} test trials per condition, "

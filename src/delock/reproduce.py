@@ -26,6 +26,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from delock.checkpoint import atomic_write_bytes, atomic_write_json, read_json
+from delock.run import RunRecord, read_record, write_record
+from delock.suites.registry import DEFAULT_SUITE, get_suite
 
 ALL_TASKS = ("T1", "T2", "T3", "T4", "T5", "T6", "T7", "T8")
 ALL_RECIPES = ("sft", "no_vis_anchor", "frozen_vis", "delock_no_cpg", "delock", "retain",
@@ -57,16 +59,15 @@ class ReproduceConfig:
     base: Path | None = None       # default: the shipped generalist
     report_only: bool = False
     analysis: bool = True          # attention (T3), counterfactual (T7), lock-in meter, probes (tabletop only)
-    suite: str = "tabletop"        # tabletop or libero (LIBERO: T1, T2, T5, T6; needs --base)
+    suite: str = DEFAULT_SUITE     # tabletop or libero (LIBERO: T1, T2, T5, T6; needs --base)
     sim_workers: int = 1           # simulator processes per job (LIBERO only; jobs already run in parallel)
 
     def resolved(self) -> "ReproduceConfig":
         from delock.posttrain import DEFAULT_LAMBDA, GENERALIST, POSTTRAIN_STEPS, check_base
-        from delock.suites.registry import suite_tasks
 
         q = self.quick
-        if self.suite != "tabletop":
-            return self._resolved_other_suite(check_base, suite_tasks)
+        if self.suite != DEFAULT_SUITE:
+            return self._resolved_other_suite(check_base)
         return dataclasses.replace(
             self,
             tasks=self.tasks or (QUICK_TASKS if q else ALL_TASKS),
@@ -81,10 +82,10 @@ class ReproduceConfig:
             base=self.base or GENERALIST,
         )
 
-    def _resolved_other_suite(self, check_base, suite_tasks) -> "ReproduceConfig":
+    def _resolved_other_suite(self, check_base) -> "ReproduceConfig":
         """The same defaults on another suite's tasks; its generalist must be given (--base), and the
         analysis (tabletop tasks T3/T7 and probes) is skipped."""
-        have = suite_tasks(self.suite)  # first: an unknown suite name is the clearer error
+        have = get_suite(self.suite).tasks()  # first: an unknown suite name is the clearer error
         check_base(self.suite, self.base)
         named_lam = self.lam_tasks if self.lam_tasks != ReproduceConfig.lam_tasks else ()
         for t in (*self.tasks, *named_lam):
@@ -92,7 +93,7 @@ class ReproduceConfig:
                 raise ValueError(f"task {t!r} is not in the {self.suite} suite ({list(have)})")
         lam_tasks = tuple(t for t in self.lam_tasks if t in have)
         # QUICK_TASKS (T2, T6) exist in every suite; the full run is every task of the suite.
-        resolved = dataclasses.replace(self, suite="tabletop", tasks=self.tasks or (() if self.quick else have),
+        resolved = dataclasses.replace(self, suite=DEFAULT_SUITE, tasks=self.tasks or (() if self.quick else have),
                                        lam_tasks=lam_tasks, base=self.base).resolved()
         return dataclasses.replace(resolved, suite=self.suite, analysis=False,
                                    out=self.out or Path("results") / (time.strftime("%Y-%m-%d") + f"-{self.suite}"
@@ -160,18 +161,15 @@ def run_job(job: Job, cfg: ReproduceConfig) -> dict:
     from delock.posttrain import GENERALIST, base_metadata, load_policy, post_train, suite_config_for, task_datasets
     from delock.recipes import get_recipe
     from delock.suites.spec import TASKS
-    from delock.suites.tabletop import SuiteConfig
     from delock.train import TrainConfig
 
     torch.set_num_threads(1)
     t0 = time.time()
     recipe = get_recipe(job.recipe)
     base = load_policy(cfg.base)
-    action_repr = base_metadata(cfg.base).get("action_repr", "absolute")
-    if cfg.suite == "tabletop":
-        suite = SuiteConfig(image_size=base.cfg.image_size, action_repr=action_repr)
-    else:  # the suite's config from the base (checks the base was pre-trained on this suite)
-        suite = suite_config_for(cfg.suite, base, base_metadata(cfg.base), cfg.base, cfg.sim_workers)
+    action_repr = base_metadata(cfg.base).action_repr
+    # the suite's config from the base (checks the base was pre-trained on this suite)
+    suite = suite_config_for(cfg.suite, base, base_metadata(cfg.base), cfg.base, cfg.sim_workers)
     spec = TASKS[job.task]
     run_dir = Path(cfg.out) / "runs" / job.name
     train_dir = Path(cfg.out) / "trainings" / training_name(job, cfg)
@@ -187,7 +185,7 @@ def run_job(job: Job, cfg: ReproduceConfig) -> dict:
                 "data_seed": 1000 * job.seed, "suite": cfg.suite}
         post_train(recipe, base, datasets, train_cfg, train_dir, meta, action_repr, progress=False)
     policy = load_policy(train_dir / "model")
-    meta = {**read_json(train_dir / "metadata.json"), "recipe": job.recipe}
+    meta = read_record(train_dir).replace(recipe=job.recipe)
     _copy_run(train_dir, run_dir, policy, meta)
     t_train = time.time() - t0
     if job.lam is not None:  # a λ-sweep job: validation seeds only, every condition
@@ -214,16 +212,15 @@ def run_job(job: Job, cfg: ReproduceConfig) -> dict:
             scores[alpha] = sum(r.successes for r in res) / sum(r.trials for r in res)
         alpha = pick_best(scores, prefer=1.0)
         finetuned = load_policy(run_dir / "model")
-        finetuned.save_pretrained(run_dir / "model_finetuned", metadata=meta)
+        finetuned.save_pretrained(run_dir / "model_finetuned", metadata=meta.to_json())
         policy = TinyVLA(base.cfg)
         policy.load_state_dict(interpolate_state_dicts(finetuned.state_dict(), base.state_dict(), alpha))
-        policy.eval().save_pretrained(run_dir / "model", metadata={**meta, "retain_alpha": alpha})
+        policy.eval().save_pretrained(run_dir / "model", metadata=meta.replace(retain_alpha=alpha).to_json())
         selection["alpha_sweep"] = {f"{k:g}": v for k, v in scores.items()}
         selection["alpha"] = alpha
     selection["guidance_scale"] = w
     # Record the chosen w with the run, so `delock eval` and `delock serve` use it by default.
-    atomic_write_json(run_dir / "metadata.json", {**meta, "guidance_scale": w, **(
-        {"retain_alpha": selection["alpha"]} if "alpha" in selection else {})})
+    write_record(run_dir, meta.replace(guidance_scale=w, retain_alpha=selection.get("alpha")))
     results = evaluate_policy(policy, meta, EvalConfig(trials=cfg.trials, split="test"), w)
     out = {"job": dataclasses.asdict(job), "selection": selection, "training": train_dir.name,
            "shared_training": shared, "train_seconds": round(t_train, 1),
@@ -234,12 +231,12 @@ def run_job(job: Job, cfg: ReproduceConfig) -> dict:
     return out
 
 
-def _copy_run(train_dir: Path, run_dir: Path, policy, meta: dict) -> None:
-    """runs/<job>/: the shared training's logs and adapters, and its model under this job's metadata."""
+def _copy_run(train_dir: Path, run_dir: Path, policy, record: RunRecord) -> None:
+    """runs/<job>/: the shared training's logs and adapters, and its model under this job's record."""
     shutil.copytree(train_dir, run_dir, ignore=shutil.ignore_patterns("checkpoint", "model", "metadata.json"),
                     dirs_exist_ok=True)
-    policy.save_pretrained(run_dir / "model", metadata=meta)
-    atomic_write_json(run_dir / "metadata.json", meta)
+    policy.save_pretrained(run_dir / "model", metadata=record.to_json())
+    write_record(run_dir, record)
 
 
 def _run_group(jobs: list[Job], cfg: ReproduceConfig) -> list[dict]:
@@ -268,7 +265,7 @@ def base_results(cfg: ReproduceConfig) -> dict:
     if not missing:
         return read_json(path)
     torch.set_num_threads(1)
-    action_repr = base_metadata(cfg.base).get("action_repr", "absolute")
+    action_repr = base_metadata(cfg.base).action_repr
     results = evaluate_all_tasks(load_policy(cfg.base), action_repr, EvalConfig(trials=cfg.trials, split="test"),
                                  tasks=missing, suite=cfg.suite)
     out = {"job": {"recipe": "pretrained", "task": "all", "seed": 0},

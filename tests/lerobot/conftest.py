@@ -29,7 +29,7 @@ def posttrained(tmp_path_factory):
     DeLock post-train through the CLI (shared by the training and evaluation tests)."""
     from delock import cli
     from delock.backends.lerobot.testing import save_tiny_checkpoint, tiny_lerobot
-    from delock.data import generate_demos
+    from delock.suites.tabletop.demos import generate_demos
 
     root = tmp_path_factory.mktemp("lerobot")
     demos = generate_demos("T6", 2, 0)

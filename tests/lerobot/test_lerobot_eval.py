@@ -11,9 +11,8 @@ pytest.importorskip("lerobot", reason="LeRobot is not installed in this venv (ma
 
 import torch  # noqa: E402
 
-from delock.backends.lerobot.evaluate import (  # noqa: E402
-    chunk_noise, lerobot_chunk_policy, load_lerobot_run, raw_observation, suite_metadata,
-)
+from delock.backends.lerobot.backend import lerobot_chunk_policy  # noqa: E402
+from delock.backends.lerobot.evaluate import chunk_noise, load_lerobot_run, raw_observation  # noqa: E402
 from delock.guidance import GuidanceConfig  # noqa: E402
 
 
@@ -27,13 +26,23 @@ def run(posttrained):
         return load_lerobot_run(root / "run", meta), meta
 
 
-def test_run_records_the_suite_task_and_saves_its_tokenizer(posttrained, run):
+def test_run_records_the_suite_task_and_saves_its_tokenizer(posttrained, run, tmp_path):
+    from delock.evaluate import load_run
+    from delock.run import read_record
+
     root, _ = posttrained
     _, meta = run
     assert (meta["suite"], meta["task"], meta["action_repr"]) == ("tabletop", "T6", "absolute")
+    record = read_record(root / "run")
+    assert (record.backend, record.suite, record.task, record.schema) == ("lerobot-pi05", "tabletop", "T6", 1)
+    assert record.negative_prompts == tuple(meta["trained_prompts"]) and record.get("rename_map") is not None
     assert (root / "run" / "model" / "tokenizer" / "tokenizer.json").exists()
-    with pytest.raises(ValueError, match="records no embedded-suite task / action_repr"):
-        suite_metadata({k: v for k, v in meta.items() if k not in ("task", "action_repr")})
+    # a run on a dataset no delock suite wrote records no task: `delock eval` says so before loading weights
+    bare = tmp_path / "bare"
+    bare.mkdir()
+    (bare / "metadata.json").write_text(json.dumps({k: v for k, v in meta.items() if k not in ("task", "suite")}))
+    with pytest.raises(ValueError, match="records no embedded-suite task"):
+        load_run(bare)
 
 
 def test_observation_mapping_is_the_exports(posttrained, run):

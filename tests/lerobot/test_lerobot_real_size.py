@@ -112,7 +112,7 @@ def test_state_is_normalised_when_the_published_preprocessor_lists_no_features(p
 
     from delock.backends.lerobot.data import open_metadata
     from delock.backends.lerobot.features import match_features
-    from delock.backends.lerobot.posttrain import load_config, load_processors
+    from delock.backends.lerobot.checkpoints import load_config, load_processors
 
     root, demos = posttrained
     meta = open_metadata(root / "ds")
@@ -204,7 +204,7 @@ def test_the_unused_adapters_are_the_last_vlm_layers_output_path(kind, layer, un
 
 
 def test_cuda_asked_for_without_cuda_is_an_error():
-    from delock.backends.lerobot.posttrain import resolve_device
+    from delock.backends.lerobot.checkpoints import resolve_device
 
     if torch.cuda.is_available():
         pytest.skip("CUDA is usable here")
@@ -234,7 +234,7 @@ def test_cpg_leaves_a_compiled_sampler_in_place(tiny_models):
 
 def test_multi_task_datasets_keep_their_tasks_as_the_negatives(tmp_path):
     from delock.backends.lerobot.testing import save_tiny_checkpoint
-    from delock.data import generate_demos
+    from delock.suites.tabletop.demos import generate_demos
 
     demos = generate_demos("T6", 2, 0)
     demos.episodes[1]["prompt"] = "put mug on right plate"

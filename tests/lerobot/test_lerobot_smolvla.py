@@ -192,7 +192,7 @@ def test_two_step_anchored_posttrain_and_cpg_on_the_export(posttrained, tmp_path
     from lerobot.policies.smolvla.modeling_smolvla import SmolVLAPolicy
 
     from delock import cli
-    from delock.backends.lerobot.posttrain import load_processors
+    from delock.backends.lerobot.checkpoints import load_processors
     from delock.backends.lerobot.testing import save_tiny_checkpoint
 
     root, demos = posttrained  # reuses the exported LeRobotDataset

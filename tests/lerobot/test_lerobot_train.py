@@ -103,7 +103,7 @@ def test_merged_export_loads_in_stock_lerobot_and_cpg_holds(posttrained):
     from safetensors.torch import load_file
 
     from delock.backends.lerobot.cpg import negative_tokens, predict_action_chunk
-    from delock.backends.lerobot.posttrain import load_processors
+    from delock.backends.lerobot.checkpoints import load_processors
     from delock.backends.lerobot.testing import raw_batch, tiny_lerobot
     from delock.guidance import GuidanceConfig
 

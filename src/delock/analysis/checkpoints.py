@@ -10,7 +10,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
-from delock.checkpoint import CheckpointError, read_json
+from delock.checkpoint import CheckpointError
+from delock.run import checkpoint_record, has_record, read_record
 
 
 @dataclass(frozen=True)
@@ -25,13 +26,13 @@ class Checkpoint:
 
     @property
     def suite_config(self):
-        from delock.suites.tabletop import SuiteConfig
+        from delock.suites.tabletop.suite import TABLETOP
 
-        return SuiteConfig(image_size=self.model.cfg.image_size, action_repr=self.action_repr)
+        return TABLETOP.config(image_size=self.model.cfg.image_size, action_repr=self.action_repr)
 
 
 def default_base() -> Path:
-    from delock.posttrain import GENERALIST
+    from delock.backends.tiny.generalist import GENERALIST
 
     return GENERALIST
 
@@ -41,15 +42,13 @@ def load_checkpoint(path: str | Path | None = None, label: str | None = None) ->
     from delock.backends.tiny import TinyVLA
 
     path = Path(path) if path is not None else default_base()
-    if (path / "model" / "config.json").is_file() and (path / "metadata.json").is_file():
-        meta = read_json(path / "metadata.json")
+    if (path / "model" / "config.json").is_file() and has_record(path):
+        record = read_record(path)
         model = TinyVLA.from_pretrained(path / "model")
-        return Checkpoint(model, label or path.name, path, meta.get("task"), meta.get("action_repr", "absolute"),
-                          recipe=meta.get("recipe", ""))
+        return Checkpoint(model, label or path.name, path, record.task, record.action_repr, recipe=record.recipe or "")
     if (path / "config.json").is_file():
-        meta = read_json(path / "metadata.json") if (path / "metadata.json").is_file() else {}
         return Checkpoint(TinyVLA.from_pretrained(path), label or "generalist", path, None,
-                          meta.get("action_repr", "absolute"), recipe="pretrained")
+                          checkpoint_record(path).action_repr, recipe="pretrained")
     raise CheckpointError(f"{path} is neither a post-training run (metadata.json + model/) nor a model "
                           f"directory (config.json); a trainer checkpoint must be exported first")
 

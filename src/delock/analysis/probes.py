@@ -11,6 +11,7 @@ from collections.abc import Sequence
 
 from delock.evaluate import ConditionResult, EvalConfig, model_policy, run_condition
 from delock.guidance import GuidanceConfig
+from delock.suites.registry import suite_of
 
 
 def run_probes(model, task: str, suite_config, names: Sequence[str] = (), scale: float = 1.0, trials: int = 20,
@@ -22,7 +23,7 @@ def run_probes(model, task: str, suite_config, names: Sequence[str] = (), scale:
     probes = [spec.probe(n) for n in names] if names else list(spec.probes())
     guidance = GuidanceConfig(scale=scale, negative_prompts=(spec.train_prompt,))
     cfg = EvalConfig(trials=trials, split=split, noise_seed=noise_seed)
-    policy = model_policy(model, guidance, noise_seed=noise_seed, noise_scale=cfg.noise_scale_for("tabletop"))
+    policy = model_policy(model, guidance, noise_seed=noise_seed, noise_scale=cfg.noise_scale_for(suite_of(suite_config).name))
     return [run_condition(policy, task, p, suite_config, cfg, guidance_scale=scale) for p in probes]
 
 

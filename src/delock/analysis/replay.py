@@ -19,6 +19,7 @@ import numpy as np
 from delock.analysis.scenes import chunk_path, divergence, goal_point, pixel_coords
 from delock.evaluate import EvalConfig, model_policy, run_condition
 from delock.guidance import GuidanceConfig
+from delock.suites.registry import suite_of
 
 
 @dataclass
@@ -65,7 +66,7 @@ def record(model, task: str, condition: str, scale: float, suite_config, trials:
     guidance = GuidanceConfig(scale=scale, negative_prompts=(spec.train_prompt,))
     cfg = EvalConfig(trials=trials, split=split, noise_seed=noise_seed)
     rec = Recording(task, cond.name, cond.prompt, spec.train_prompt, scale, suite_config.action_repr, cfg.seeds(),
-                    noise_scale=cfg.noise_scale_for("tabletop"))
+                    noise_scale=cfg.noise_scale_for(suite_of(suite_config).name))
     policy = model_policy(model, guidance, noise_seed=noise_seed, noise_scale=rec.noise_scale)
 
     def recording_policy(obs: dict, prompts: Sequence[str], step: int) -> np.ndarray:

@@ -13,8 +13,10 @@ extensions, which stock clients never send) override them for one request:
     noise_scale       number >= 0           the flow starts from noise_scale · that noise (default 1,
                                             pi0's sampling; `delock eval --remote` sends the suite's)
 
-The engine serves a TinyVLA checkpoint (the backend this package ships); it needs three facts
-about the model besides the FlowVLA protocol: its cameras, image size and state size.
+The engine serves any backend's run through its `ChunkSampler` (`backends.base`): the tiny VLA's
+runs and checkpoints, and LeRobot pi0.5 / pi0 / SmolVLA runs of `delock lerobot posttrain` (in
+the LeRobot venv), whose τ⁻ are the dataset's task strings the run records. It needs what the
+sampler says of the model: its cameras, image size, state size, horizon and action size.
 """
 
 from __future__ import annotations
@@ -30,10 +32,9 @@ import numpy as np
 import torch
 
 from delock import __version__
-from delock.backends.tiny import TinyVLA
-from delock.checkpoint import CheckpointError, read_json
+from delock.backends.base import ChunkSampler
 from delock.guidance import GuidanceConfig
-from delock.policy import sample_chunk
+from delock.run import LoadedRun, RunRecord, load_run
 from delock.serve.presets import DROID, LIBERO, BadRequest, PresetArrays, choose, tabletop, to_observation
 
 PRESETS = ("auto", "droid", "libero", "tabletop")
@@ -46,18 +47,10 @@ OPTIONAL_KEYS = {
 }
 
 
-def load_checkpoint(path: str | Path) -> tuple[TinyVLA, dict]:
-    """A post-training run (model/ + metadata.json) or a bare checkpoint (config.json, metadata.json?)."""
-    path = Path(path)
-    if (path / "model" / "config.json").is_file():
-        model_dir = path / "model"
-        meta_path = path / "metadata.json" if (path / "metadata.json").is_file() else model_dir / "metadata.json"
-    elif (path / "config.json").is_file():
-        model_dir, meta_path = path, path / "metadata.json"
-    else:
-        raise CheckpointError(f"{path} is neither a post-training run (model/, metadata.json) nor a checkpoint "
-                              "(config.json); pass --checkpoint <run>")
-    return TinyVLA.from_pretrained(model_dir), (read_json(meta_path) if meta_path.is_file() else {})
+def load_checkpoint(path: str | Path) -> LoadedRun:
+    """A post-training run of any backend (model/ + metadata.json) or a bare tiny checkpoint
+    (config.json, metadata.json?): its sampler and record (`run.load_run`)."""
+    return load_run(path)
 
 
 @dataclass(frozen=True)
@@ -74,7 +67,7 @@ class Request:
 class ServedPolicy:
     """Request checks (cheap, on the event loop) and inference (on the one inference thread)."""
 
-    def __init__(self, model: TinyVLA, metadata: Mapping[str, Any], *, guidance_scale: float | None = None,
+    def __init__(self, model: Any, metadata: RunRecord | Mapping[str, Any], *, guidance_scale: float | None = None,
                  negative_prompts: Sequence[str] = (), interval: tuple[float, float] = (0.0, 1.0),
                  rescale: float = 0.0, preset: str = "auto", flow_steps: int = 10, seed: int = 0,
                  max_batch: int = 64, checkpoint: str = "", compiled: bool = False):
@@ -82,16 +75,23 @@ class ServedPolicy:
             raise ValueError(f"unknown preset {preset!r}; choose from {PRESETS}")
         if flow_steps < 1 or max_batch < 1:
             raise ValueError("flow_steps and max_batch must be >= 1")
-        self.model = model.eval()
-        self.checkpoint_metadata = dict(metadata)
-        negatives = tuple(negative_prompts) or tuple(metadata.get("negative_prompts", ()))
-        scale = float(metadata.get("guidance_scale", 1.0)) if guidance_scale is None else float(guidance_scale)
+        # a backend's sampler, or a bare tiny-VLA model (wrapped in its sampler)
+        if not isinstance(model, ChunkSampler):
+            from delock.backends.tiny.backend import TinySampler
+
+            model = TinySampler(model)
+        self.sampler = model
+        record = metadata if isinstance(metadata, RunRecord) else RunRecord.from_json(
+            {"kind": "posttrain" if metadata.get("task") else "generalist", **metadata})
+        self.record = record
+        negatives = tuple(negative_prompts) or record.negative_prompts
+        scale = float(record.get("guidance_scale", 1.0)) if guidance_scale is None else float(guidance_scale)
         self.guidance = GuidanceConfig(scale=scale, negative_prompts=negatives, interval=tuple(interval),
                                        rescale=rescale)
         for p in negatives:
             self._check_prompt(p, "negative prompt")
-        cfg = model.cfg
-        known = {"droid": DROID, "libero": LIBERO, "tabletop": tabletop(cfg.cameras, cfg.image_size, cfg.state_dim)}
+        s = self.sampler
+        known = {"droid": DROID, "libero": LIBERO, "tabletop": tabletop(s.cameras, s.image_size, s.state_dim)}
         self.presets = tuple(known.values()) if preset == "auto" else (known[preset],)
         self.preset = preset
         self.flow_steps = flow_steps
@@ -102,8 +102,8 @@ class ServedPolicy:
 
     @classmethod
     def load(cls, path: str | Path, **kwargs: Any) -> "ServedPolicy":
-        model, metadata = load_checkpoint(path)
-        return cls(model, metadata, checkpoint=Path(path).name, **kwargs)  # the name: no server paths sent
+        sampler, record = load_checkpoint(path)
+        return cls(sampler, record, checkpoint=Path(path).name, **kwargs)  # the name: no server paths sent
 
     # ---- request checks --------------------------------------------------------------------
     def _check_prompt(self, prompt: Any, what: str = "prompt") -> str:
@@ -112,7 +112,7 @@ class ServedPolicy:
         if len(prompt) > MAX_PROMPT_CHARS:
             raise BadRequest(f"{what}: {len(prompt)} characters; at most {MAX_PROMPT_CHARS}")
         try:
-            self.model.tokenizer.tokenize(prompt)
+            self.sampler.check_prompt(prompt)
         except ValueError as err:
             raise BadRequest(f"{what}: {err}") from None
         return prompt
@@ -176,30 +176,29 @@ class ServedPolicy:
     def infer(self, request: Request) -> tuple[np.ndarray, float]:
         """The action chunk(s), float32 (horizon, action_dim) or (B, horizon, action_dim), and the
         sampling time in ms. Call from one thread at a time (the server's inference thread)."""
-        cfg = self.model.cfg
-        obs = to_observation(request.arrays, cfg.cameras, cfg.image_size, cfg.state_dim)
+        s = self.sampler
+        obs = to_observation(request.arrays, s.cameras, s.image_size, s.state_dim)
         generator = self._generator if request.seed is None else torch.Generator().manual_seed(request.seed)
-        noise = torch.randn(obs.batch_size, self.model.horizon, self.model.action_dim, generator=generator)
+        noise = torch.randn(obs.batch_size, *s.noise_shape, generator=generator)
         noise = noise * request.noise_scale
         guidance = request.guidance
         # τ⁺ = τ⁻ makes CPG exactly plain sampling: skip the negative pass (as the evaluator does).
         if guidance.never_active or all(p in guidance.negative_prompts for p in request.prompts):
             guidance = None
         start = time.perf_counter()
-        chunk = sample_chunk(self.model, obs, list(request.prompts), guidance, noise=noise, num_steps=self.flow_steps,
-                             compiled=self.compiled)
+        chunk = s.sample(obs, list(request.prompts), guidance, noise, num_steps=self.flow_steps, compiled=self.compiled)
         infer_ms = (time.perf_counter() - start) * 1000
-        actions = chunk.numpy().astype(np.float32, copy=False)
+        actions = np.asarray(chunk).astype(np.float32, copy=False)
         return (actions if request.arrays.batch is not None else actions[0]), infer_ms
 
     def warm_up(self) -> float:
         """Run one batch-1 request with the server's guidance and one without, so that a compiled
         server compiles both graphs before its first client instead of stalling that request by
         tens of seconds. Returns the seconds it took."""
-        cfg = self.model.cfg
-        image = np.zeros((1, cfg.image_size, cfg.image_size, 3), np.uint8)
-        arrays = PresetArrays(tuple(image for _ in cfg.cameras), np.zeros((1, cfg.state_dim), np.float32),
-                              tuple(None for _ in cfg.cameras), batch=None)
+        s = self.sampler
+        image = np.zeros((1, s.image_size, s.image_size, 3), np.uint8)
+        arrays = PresetArrays(tuple(image for _ in s.cameras), np.zeros((1, s.state_dim), np.float32),
+                              tuple(None for _ in s.cameras), batch=None)
         start = time.perf_counter()
         for guidance in {self.guidance, dataclasses.replace(self.guidance, scale=1.0)}:
             self.infer(Request(arrays, ("warm up",), guidance, seed=0))
@@ -208,17 +207,17 @@ class ServedPolicy:
     # ---- the metadata frame --------------------------------------------------------------------
     def metadata(self) -> dict[str, Any]:
         """Sent on connect. OpenPI clients ignore keys they do not know."""
-        meta, cfg = self.checkpoint_metadata, self.model.cfg
+        meta, s = self.record, self.sampler
         return {
-            "server": "delock", "version": __version__, "checkpoint": self.checkpoint,
-            "task": meta.get("task"), "recipe": meta.get("recipe"), "trained_prompt": meta.get("trained_prompt"),
+            "server": "delock", "version": __version__, "checkpoint": self.checkpoint, "backend": meta.backend,
+            "suite": meta.suite, "task": meta.task, "recipe": meta.recipe, "trained_prompt": meta.trained_prompt,
             "guidance_scale": self.guidance.scale, "negative_prompts": list(self.guidance.negative_prompts),
             "guidance_interval": list(self.guidance.interval), "guidance_rescale": self.guidance.rescale,
             "flow_steps": self.flow_steps,
-            "action_horizon": self.model.horizon, "action_dim": self.model.action_dim,
-            "action_repr": meta.get("action_repr", "absolute"),
-            "action_space": "the model's normalized action space (see action_repr), not robot commands",
-            "cameras": list(cfg.cameras), "image_size": cfg.image_size, "state_dim": cfg.state_dim,
+            "action_horizon": s.horizon, "action_dim": s.action_dim,
+            "action_repr": meta.action_repr,
+            "action_space": s.action_space,
+            "cameras": list(s.cameras), "image_size": s.image_size, "state_dim": s.state_dim,
             "preset": self.preset, "presets": {p.name: p.describe() for p in self.presets},
             "optional_request_keys": OPTIONAL_KEYS, "max_batch": self.max_batch,
             "errors": "a bad request is answered by a text frame naming the problem and the connection stays "

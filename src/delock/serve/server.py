@@ -43,7 +43,7 @@ try:
 except ImportError as err:  # pragma: no cover - the message is the point
     raise ImportError("delock serve needs the serve extra: pip install 'delock[serve]'") from err
 
-from delock.posttrain import GENERALIST
+from delock.backends.tiny.generalist import GENERALIST
 from delock.serve import API_KEY_ENV
 from delock.serve.codec import CodecError, packb, unpackb
 from delock.serve.engine import PRESETS, ServedPolicy

@@ -1,72 +1,52 @@
-"""Suite registry: a suite name -> its environment, config and demo generator.
+"""Suite registry: a suite name -> its `Suite` (environment, config, tasks, demo generator).
 
-The evaluator, the dataset command and the CLI route through here, so `--suite libero` works where
-`--suite tabletop` (the default) does. LIBERO modules are imported only when that suite is used
-(they need the `delock[libero]` extra).
+The evaluator, the data command, pre- and post-training and the CLI route through here, so
+`--suite libero` works where `--suite tabletop` (the default) does. LIBERO's simulator modules are
+imported only when that suite is used (they need the `delock[libero]` extra).
 """
 
 from __future__ import annotations
 
-SUITES: tuple[str, ...] = ("tabletop", "libero")
+from typing import Any
+
+from delock.suites.base import Suite
+from delock.suites.libero.suite import LIBERO
+from delock.suites.tabletop.suite import TABLETOP
+
+SUITES: dict[str, Suite] = {s.name: s for s in (TABLETOP, LIBERO)}
+DEFAULT_SUITE = TABLETOP.name
 
 
-def _check(name: str) -> None:
-    if name not in SUITES:
-        raise ValueError(f"unknown suite {name!r}; expected one of {list(SUITES)}")
-    if name == "libero":
-        from delock.suites.libero import available
+def get_suite(name: str) -> Suite:
+    """The suite called `name`; a clear error listing the known ones otherwise."""
+    try:
+        return SUITES[name]
+    except KeyError:
+        raise ValueError(f"unknown suite {name!r}; expected one of {list(SUITES)}") from None
 
-        if not available():
-            raise ImportError("the LIBERO suite needs the libero extra: pip install 'delock[libero]' (make setup-libero)")
+
+def suite_of(config: Any) -> Suite:
+    """The suite a config object belongs to."""
+    for suite in SUITES.values():
+        if suite.owns(config):
+            return suite
+    raise TypeError(f"{type(config).__name__} is no suite's config (known suites: {list(SUITES)})")
 
 
 def suite_tasks(name: str) -> tuple[str, ...]:
     """The task ids a suite has (tabletop: T1..T8, libero: T1, T2, T5, T6). Needs no simulator."""
-    if name not in SUITES:
-        raise ValueError(f"unknown suite {name!r}; expected one of {list(SUITES)}")
-    if name == "libero":
-        from delock.suites.libero.scenes import TASK_IDS
-
-        return TASK_IDS
-    from delock.suites.spec import TASKS
-
-    return tuple(TASKS)
+    return get_suite(name).tasks()
 
 
 def suite_config(name: str, **kwargs):
-    """The suite's frozen config (tabletop: SuiteConfig, libero: LiberoConfig) from shared fields."""
-    _check(name)
-    if name == "libero":
-        from delock.suites.libero.config import LiberoConfig
-
-        return LiberoConfig(**kwargs)
-    from delock.suites.tabletop import SuiteConfig
-
-    return SuiteConfig(**kwargs)
-
-
-def suite_of(config) -> str:
-    from delock.suites.libero.config import LiberoConfig
-
-    return "libero" if isinstance(config, LiberoConfig) else "tabletop"
+    """The suite's frozen config (tabletop: SuiteConfig, libero: LiberoConfig)."""
+    return get_suite(name).config(**kwargs)
 
 
 def make_env(task: str, num_envs: int, config):
     """A batched environment of `task` for the suite the config belongs to."""
-    if suite_of(config) == "libero":
-        _check("libero")
-        from delock.suites.libero.env import LiberoEnv
-
-        return LiberoEnv(task, num_envs, config)
-    from delock.suites.tabletop import TabletopEnv
-
-    return TabletopEnv(task, num_envs=num_envs, config=config)
+    return suite_of(config).make_env(task, num_envs, config)
 
 
 def generate_demos(name: str, source: str, episodes: int, seed: int, config, condition=None):
-    _check(name)
-    if name == "libero":
-        from delock.suites.libero.data import generate_demos as gen
-    else:
-        from delock.data import generate_demos as gen
-    return gen(source, episodes, seed, config, condition)
+    return get_suite(name).generate_demos(source, episodes, seed, config, condition)

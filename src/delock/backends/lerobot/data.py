@@ -70,9 +70,10 @@ def export_lerobot(demos, out: str | Path, repo_id: str = "delock/tabletop", act
         ds.save_episode()
     ds.finalize()
     from delock.checkpoint import atomic_write_json
+    from delock.suites.registry import DEFAULT_SUITE
 
     source = demos.meta.get("source")
-    atomic_write_json(out / SUITE_META, {"suite": demos.meta.get("suite", "tabletop"), "source": source,
+    atomic_write_json(out / SUITE_META, {"suite": demos.meta.get("suite", DEFAULT_SUITE), "source": source,
                                          "task": source if source != "pretrain" else None,
                                          "action_repr": action_repr,
                                          "condition": demos.meta.get("condition")})

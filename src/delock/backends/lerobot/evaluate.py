@@ -22,7 +22,6 @@ from typing import Any
 import numpy as np
 import torch
 
-from delock.guidance import GuidanceConfig
 
 IMAGE_KEY = "observation.images."
 STATE_KEY = "observation.state"
@@ -84,52 +83,17 @@ def chunk_noise(policy, rows: int, noise_seed: int, step: int) -> torch.Tensor:
     return torch.randn(rows, cfg.chunk_size, cfg.max_action_dim, generator=g)
 
 
-def lerobot_chunk_policy(run: LerobotRun, guidance: GuidanceConfig, flow_steps: int = 10, noise_seed: int = 0,
-                         noise_scale: float = 1.0):
-    """`ChunkPolicy` (obs, prompts, step) -> (B, chunk_size, action_dim) numpy, unnormalised actions."""
-    from delock.backends.lerobot.cpg import negative_tokens, predict_action_chunk
-
-    policy, pre, post = run.policy, run.preprocessor, run.postprocessor
-    cameras = run.cameras
-    device = next(policy.parameters()).device
-
-    def act(obs: dict, prompts: Sequence[str], step: int) -> np.ndarray:
-        raw = raw_observation(obs, prompts, cameras)
-        batch = pre(dict(raw))
-        noise = (chunk_noise(policy, len(prompts), noise_seed, step) * noise_scale).to(device)
-        # When τ⁺ = τ⁻ (in-distribution, OOD location) CPG is exactly plain sampling: skip it.
-        same = all(p in guidance.negative_prompts for p in prompts)
-        if guidance.never_active or same:
-            actions = policy.predict_action_chunk(batch, noise=noise, num_steps=flow_steps)
-        else:
-            negs = negative_tokens(pre, raw, guidance.negative_prompts)
-            actions = predict_action_chunk(policy, batch, guidance, negs, noise=noise, num_steps=flow_steps)
-        return post(actions).detach().float().cpu().numpy()
-
-    return act
-
-
-def load_lerobot_run(run_dir: str | Path, meta: dict, device: str | None = None) -> LerobotRun:
+def load_lerobot_run(run_dir: str | Path, meta, device: str | None = None) -> LerobotRun:
     """The run's merged export (`model/`) with its processors; a tokenizer saved with the run
     (`model/tokenizer/`) replaces the checkpoint's hub one, so a run evaluates offline."""
-    from delock.backends.lerobot.posttrain import load_policy, load_processors
+    from delock.backends.lerobot.checkpoints import load_policy, load_processors
 
     model_dir = Path(run_dir) / "model"
     if not (model_dir / "config.json").exists():
         raise FileNotFoundError(f"{model_dir} holds no merged LeRobot export (config.json); "
                                 "is this a `delock lerobot posttrain` run?")
-    policy, _ = load_policy(meta["backend"], str(model_dir), device)
+    policy, _ = load_policy(meta.get("backend"), str(model_dir), device)  # meta: the run's RunRecord (or its JSON)
     tokenizer = model_dir / "tokenizer"
     pre, post = load_processors(policy, str(model_dir), tokenizer=str(tokenizer) if tokenizer.is_dir() else None,
                                 rename_map=meta.get("rename_map"))
     return LerobotRun(policy.eval(), pre, post, meta.get("cameras"))
-
-
-def suite_metadata(meta: dict) -> dict:
-    """Check that the run records the suite fields the evaluator needs (task, action_repr); a run
-    records them when its dataset was written by `delock data export-lerobot`."""
-    missing = [k for k in ("task", "action_repr") if k not in meta]
-    if missing:
-        raise ValueError(f"this LeRobot run records no embedded-suite {' / '.join(missing)}: `delock eval` rolls out "
-                         "runs trained on a `delock data export-lerobot` dataset of one task")
-    return meta

@@ -237,7 +237,7 @@ def base_config(backend: str):
 def run(cfg: MemoryConfig) -> MemoryEstimate:
     from delock.backends.lerobot import require_lerobot
     from delock.backends.lerobot.families import get_family
-    from delock.backends.lerobot.posttrain import load_config, resolve_checkpointing, resolve_dtype
+    from delock.backends.lerobot.checkpoints import load_config, resolve_checkpointing, resolve_dtype
     from delock.recipes import get_recipe
 
     require_lerobot()

@@ -17,6 +17,9 @@ from delock.suites import spec
 from delock.suites.libero.config import LiberoConfig
 from delock.suites.libero.env import ACTION_DIM, SOURCES, STATE_DIM, LiberoEnv
 
+# the absolute action's rotation part (3:6) stays LIBERO's delta: zero holds the orientation
+ABSOLUTE_DELTA_DIMS = (3, 4, 5)
+
 
 def generate_demos(source: str, episodes: int, seed: int = 0, config: LiberoConfig | None = None,
                    condition: spec.Condition | str | None = None, max_attempts_factor: float = 1.5) -> DemoDataset:
@@ -71,7 +74,7 @@ def generate_demos(source: str, episodes: int, seed: int = 0, config: LiberoConf
         episode_index=np.repeat(np.arange(len(metas), dtype=np.int32), lengths),
         frame_index=np.concatenate([np.arange(k, dtype=np.int32) for k in lengths]),
         episodes=metas,
-        meta={"suite": "libero", "source": source, "seed": int(seed), "expert_failures": failed,
+        meta={"suite": "libero", "source": source, "absolute_delta_dims": list(ABSOLUTE_DELTA_DIMS), "seed": int(seed), "expert_failures": failed,
               "condition": metas[0]["condition"] if metas else None, "config": asdict(config),
               "state_dim": STATE_DIM, "action_dim": ACTION_DIM,
               "seconds": round(time.perf_counter() - t0, 1)},

@@ -26,10 +26,10 @@ import numpy as np
 from delock.suites import spec
 from delock.suites.tabletop.config import SuiteConfig
 from delock.suites.tabletop.pretrain import broad_mix, pretrain_scene
+from delock.suites.tabletop.probes import condition_scene
 from delock.suites.tabletop.render import Camera, wrist_half
 from delock.suites.tabletop.scene import GOAL_KINDS, Scene
 from delock.suites.tabletop.sprites import OBJECT_ID, door_bin
-from delock.suites.tabletop.tasks import condition_scene
 from delock.suites.tabletop.world import (ALL_KINDS, BODIES, EE_BOUND, FIXTURES, HANDLE_TOL, SHADOW_OFFSET, STACK_OFFSET,
                                            STACK_TOL)
 

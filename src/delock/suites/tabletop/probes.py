@@ -77,3 +77,10 @@ def probe_scene(task_id: str, rng: np.random.Generator, probe: spec.Probe) -> Sc
     goal = _goal(task_id, probe, base, objects)
     return dataclasses.replace(base, objects=objects, prompt=probe.prompt, goal=goal,
                                trained_goal=None if goal == base.goal else base.goal)
+
+
+def condition_scene(task_id: str, rng: np.random.Generator, condition: spec.Condition) -> Scene:
+    """The evaluation scene of one condition or probe (the trained goal is kept for lock-in detection)."""
+    if isinstance(condition, spec.Probe):
+        return probe_scene(task_id, rng, condition)
+    return task_scene(task_id, rng, condition.prompt, condition.ood, trained_goal=True)

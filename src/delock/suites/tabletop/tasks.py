@@ -225,11 +225,3 @@ def task_scene(task_id: str, rng: np.random.Generator, prompt: str, ood: bool, t
         cameras=task.cameras, family=task_id, trained_goal=trained, acted_role=task.acted_role,
     )
 
-
-def condition_scene(task_id: str, rng: np.random.Generator, condition: spec.Condition) -> Scene:
-    """The evaluation scene of one condition or probe (the trained goal is kept for lock-in detection)."""
-    if isinstance(condition, spec.Probe):
-        from delock.suites.tabletop.probes import probe_scene  # probes build on the scenes above
-
-        return probe_scene(task_id, rng, condition)
-    return task_scene(task_id, rng, condition.prompt, condition.ood, trained_goal=True)

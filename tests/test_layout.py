@@ -1,0 +1,105 @@
+"""The package's layout: imports point down (no cycle, lazy imports included), and no suite or
+backend name is compared as a string outside its registry."""
+
+from __future__ import annotations
+
+import ast
+import graphlib
+from pathlib import Path
+
+import delock
+
+PACKAGE = Path(delock.__file__).parent
+REGISTRIES = {"suites/registry.py", "backends/registry.py"}
+
+
+def _modules() -> dict[str, Path]:
+    out = {}
+    for path in PACKAGE.rglob("*.py"):
+        parts = ["delock", *path.relative_to(PACKAGE).with_suffix("").parts]
+        if parts[-1] == "__init__":
+            parts = parts[:-1]
+        out[".".join(parts)] = path
+    return out
+
+
+def _target(name: str, modules: dict[str, Path]) -> str | None:
+    """The delock module an imported name lives in (a submodule, else its closest package)."""
+    while name and name not in modules:
+        name = name.rpartition(".")[0]
+    return name or None
+
+
+def import_graph() -> dict[str, set[str]]:
+    """module -> the delock modules it imports anywhere in its body (function-level imports too:
+    a lazy import that climbs back up is a cycle all the same)."""
+    modules = _modules()
+    graph: dict[str, set[str]] = {m: set() for m in modules}
+    for mod, path in modules.items():
+        package = mod if path.name == "__init__.py" else mod.rpartition(".")[0]
+        for node in ast.walk(ast.parse(path.read_text(), str(path))):
+            names: list[str] = []
+            if isinstance(node, ast.Import):
+                names = [a.name for a in node.names]
+            elif isinstance(node, ast.ImportFrom):
+                base = node.module or ""
+                if node.level:
+                    anchor = package.split(".")[: len(package.split(".")) - node.level + 1]
+                    base = ".".join(anchor + ([node.module] if node.module else []))
+                names = [f"{base}.{a.name}" for a in node.names] or [base]
+            for name in names:
+                if name.split(".")[0] == "delock":
+                    target = _target(name, modules)
+                    if target and target != mod:
+                        graph[mod].add(target)
+    return graph
+
+
+def test_the_import_graph_has_no_cycle():
+    graph = import_graph()
+    assert "delock.suites.registry" in graph and graph["delock.cli"]  # the walk found the package
+    try:
+        tuple(graphlib.TopologicalSorter(graph).static_order())
+    except graphlib.CycleError as err:
+        raise AssertionError(f"import cycle: {' -> '.join(err.args[1])}") from None
+
+
+def test_the_cycle_check_finds_a_cycle():
+    """The check itself can fail: a graph with a lazy import back up is refused."""
+    graph = {"delock.data": {"delock.suites.registry"}, "delock.suites.registry": {"delock.data"}}
+    try:
+        tuple(graphlib.TopologicalSorter(graph).static_order())
+    except graphlib.CycleError:
+        return
+    raise AssertionError("graphlib accepted a cycle")
+
+
+def _name_comparisons(tree: ast.AST, names: set[str]) -> list[int]:
+    """Lines where a string in `names` is an operand of ==, !=, in or not in."""
+    lines = []
+    for node in ast.walk(tree):
+        if not isinstance(node, ast.Compare):
+            continue
+        operands = [node.left, *node.comparators]
+        for op in operands:
+            values = op.elts if isinstance(op, (ast.Tuple, ast.List, ast.Set)) else [op]
+            if any(isinstance(v, ast.Constant) and v.value in names for v in values):
+                lines.append(node.lineno)
+    return lines
+
+
+def test_no_suite_or_backend_name_is_compared_outside_its_registry():
+    from delock.backends.registry import BACKENDS
+    from delock.suites.registry import SUITES
+
+    names = set(SUITES) | set(BACKENDS)
+    found = {}
+    for path in PACKAGE.rglob("*.py"):
+        rel = path.relative_to(PACKAGE).as_posix()
+        if rel in REGISTRIES:
+            continue
+        lines = _name_comparisons(ast.parse(path.read_text()), names)
+        if lines:
+            found[rel] = lines
+    assert not found, f"suite / backend names compared as strings (use the registry): {found}"
+    assert _name_comparisons(ast.parse('x = a == "tabletop" or b in ("libero", "z")'), names) == [1, 1]
