@@ -30,6 +30,20 @@ def test_help_lists_commands():
     assert "usage: delock <command>" in out.stdout and "sample" in out.stdout
 
 
+def test_a_command_group_lists_its_subcommands():
+    out = delock("analyze", "--help")
+    assert out.returncode == 0
+    for sub in ("analyze attention", "analyze meter", "analyze replay", "analyze results"):
+        assert sub in out.stdout
+    bare = delock("lerobot")  # no sub-command: the list, on stderr, and exit 2
+    assert bare.returncode == 2 and "lerobot posttrain" in bare.stderr and "lerobot memory" in bare.stderr
+
+
+def test_an_unknown_suite_is_named_before_any_work():
+    out = delock("suite", "show", "--suite", "mujoco", "T1")
+    assert out.returncode == 2 and "unknown suite 'mujoco'" in out.stderr
+
+
 def test_unknown_command_exits_2():
     out = delock("frobnicate")
     assert out.returncode == 2

@@ -51,7 +51,8 @@ def _run(recipe: str, out: Path) -> dict:
     from delock.posttrain import PosttrainConfig
     from delock.posttrain import run as posttrain
 
-    run_dir = posttrain(PosttrainConfig(task="T6", recipe=recipe, demos=2, steps=4, batch_size=8, out=out / recipe))
+    run_dir = posttrain(PosttrainConfig(task="T6", recipe=recipe, demos=2, steps=4, batch_size=8, lam=1e-3,
+                                         out=out / recipe))  # λ pinned: the reference tests computation, not defaults
     model, meta = load_run(run_dir)
     results = evaluate_policy(model, meta, EvalConfig(trials=2, split="validation"), guidance_scale=2.0,
                               conditions=["novel_right"], keep_trajectories=True)

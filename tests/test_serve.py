@@ -270,6 +270,13 @@ def test_remote_eval_equals_in_process_eval(server, run_dir, tmp_path):
     assert report["guidance_scale"] == 2.0 and report["task"] == "T6"
     assert [c["per_trial"] for c in report["conditions"]] == [r.per_trial for r in local]
     assert (tmp_path / "eval_remote_T6_test_w2.json").is_file()
+    assert report["suite"] == "tabletop"
+    # --suite is honoured: the suite runs here, and an unknown one is named before any connection
+    with pytest.raises(ValueError, match="unknown suite 'mujoco'"):
+        eval_run(EvalRunConfig(run=tmp_path, remote="ws://127.0.0.1:1", suite="mujoco"))
+    # a task the chosen suite does not have is refused (LIBERO has no T3; skipped without its extra)
+    with pytest.raises((ValueError, ImportError), match="no task of the libero suite|libero extra"):
+        eval_run(EvalRunConfig(run=tmp_path, remote=server.url, suite="libero", task="T3"))
 
 
 # ---- robustness --------------------------------------------------------------------------------

@@ -31,7 +31,11 @@ from delock.train import TrainConfig, plot_loss_curve, train
 # SFT reaches >= 90% on the trained prompt only on T6 (T2 80-85%, T7 55-70%; docs/results.md).
 POSTTRAIN_STEPS = 1000
 POSTTRAIN_LR = 1e-3
-DEFAULT_LAMBDA = 1e-3
+# The vision anchor's λ that the benchmark chose on validation seeds for the shipped generalist at
+# the suite's sampler (`delock reproduce`'s λ sweep, delock_no_cpg on T2/T6/T7: 0.78 for 0.01 vs
+# 0.77 for 1, docs/results.md "Generalist v6 with the suite's sampler"); `delock reproduce --quick`
+# skips the sweep and uses it too.
+DEFAULT_LAMBDA = 1e-2
 
 
 @dataclass(frozen=True)
@@ -48,7 +52,7 @@ class PosttrainConfig:
     steps: int = POSTTRAIN_STEPS
     lr: float = POSTTRAIN_LR
     batch_size: int = 32
-    lam: float = DEFAULT_LAMBDA    # vision-anchor λ (anchored recipes only)
+    lam: float = DEFAULT_LAMBDA    # vision-anchor λ (anchored recipes only; chosen on validation: DEFAULT_LAMBDA)
     anchor_mode: str = "coupled"
     seed: int = 0
     threads: int = 1
