@@ -85,8 +85,7 @@ def timed_steps(policy, data, anchor, lam: float, steps: int, batch: int, micro:
 
 def main() -> None:
     from delock.backends.lerobot.memory import GIB, estimate
-    from delock.backends.lerobot.recipes import prepare
-    from delock.recipes import get_recipe
+    from delock.recipes import get_recipe, prepare
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--tiny", action="store_true", help="tiny pi0.5 on the CPU")
@@ -112,7 +111,7 @@ def main() -> None:
         family, config, policy = build(args.tiny, device, args.dtype, not args.no_checkpointing)
         est = estimate(family, config, recipe, micro)
     torch.manual_seed(0)
-    policy, anchor = prepare(recipe, policy, family)
+    policy, anchor = prepare(recipe, policy, family.groups)
     built_s = time.perf_counter() - t0
     data = SyntheticBatches(policy.config, device)
     anchored, peak_anchored = timed_steps(policy, data, anchor, 1e-3, args.steps, args.batch_size, micro, device)

@@ -6,7 +6,8 @@ import pytest
 import torch
 from torch import nn
 
-from delock.anchor import DriftAnchor, optimizer_param_groups, param_group_table, select_names
+from delock.anchor import DriftAnchor, optimizer_param_groups
+from delock.params import param_table, select_names
 
 torch.set_num_threads(1)
 
@@ -238,12 +239,14 @@ def test_param_group_table(model):
     for p in model.prefix.parameters():
         p.requires_grad_(False)
     anchor = DriftAnchor(model, include="vision.*")
-    table = param_group_table(model, anchor)
+    table, counts = param_table(model, anchor=anchor)  # no groups: a row per top-level name
     lines = {line.split()[0]: line.split() for line in table.splitlines() if line and line[0] != "-"}
-    assert lines["group"] == ["group", "tensors", "params", "trainable", "frozen", "anchored"]
+    assert lines["part"] == ["part", "tensors", "params", "trainable", "frozen", "anchored", "lora"]
     n_prefix = sum(p.numel() for p in model.prefix.parameters())
     n_vision = sum(p.numel() for p in model.vision.parameters())
-    assert lines["prefix"][1:] == [str(len(list(model.prefix.parameters()))), f"{n_prefix:,}", "0", f"{n_prefix:,}", "0"]
+    assert lines["prefix"][1:] == [str(len(list(model.prefix.parameters()))), f"{n_prefix:,}", "0", f"{n_prefix:,}", "0",
+                                   "0"]
+    assert counts["vision"]["anchored"] == n_vision
     assert lines["vision"][5] == f"{n_vision:,}"
     assert lines["total"][2] == f"{sum(p.numel() for p in model.parameters()):,}"
 

@@ -103,3 +103,14 @@ def test_no_suite_or_backend_name_is_compared_outside_its_registry():
             found[rel] = lines
     assert not found, f"suite / backend names compared as strings (use the registry): {found}"
     assert _name_comparisons(ast.parse('x = a == "tabletop" or b in ("libero", "z")'), names) == [1, 1]
+
+
+def test_every_experiment_is_listed_with_what_it_backs():
+    """experiments/ holds the studies; its README names, for each, the default or doc section it backs."""
+    root = PACKAGE.parents[1]
+    readme = (root / "experiments" / "README.md").read_text()
+    for script in sorted((root / "experiments").glob("*.py")):
+        assert f"| `{script.name}` |" in readme, f"experiments/README.md does not list {script.name}"
+        compile(script.read_text(), str(script), "exec")
+    for script in sorted((root / "bench").glob("*.py")):  # timings only: each prints what it measured
+        compile(script.read_text(), str(script), "exec")

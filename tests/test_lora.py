@@ -6,7 +6,8 @@ from peft import LoraConfig, inject_adapter_in_model
 from peft.utils.other import get_pattern_key
 from torch import nn
 
-from delock.anchor import DriftAnchor, param_group_table
+from delock.anchor import DriftAnchor
+from delock.params import param_table
 from delock.lora import (
     LoraGroup,
     LoraSetup,
@@ -203,7 +204,7 @@ def test_paper_preset():
 def test_param_group_table_has_a_lora_column():
     model = apply_lora(toy(), setup())
     anchor = DriftAnchor(model, include="vision.*")
-    table = param_group_table(model, anchor)
+    table, _ = param_table(model, anchor=anchor)
     header = table.splitlines()[0].split()
     assert header[-1] == "lora"
     rows = {line.split()[0]: line.split() for line in table.splitlines()[2:] if line[0] != "-"}

@@ -1,9 +1,12 @@
 """Every recipe on the debug model: what trains, what is frozen, anchor and CPG on or off."""
 
+import copy
+
 import pytest
 import torch
 
 from delock.backends.tiny import TinyVLA, TinyVLAConfig
+from delock.backends.tiny.backend import tiny_param_groups
 from delock.recipes import RECIPES, get_recipe, prepare
 
 WORDS = ("put", "mug", "on", "left", "right", "plate")
@@ -32,7 +35,7 @@ def test_every_recipe_is_covered():
 def test_recipe_setup(base, name):
     vision_trains, backbone_full, has_lora, has_anchor, cpg = EXPECTED[name]
     recipe = get_recipe(name)
-    model, anchor = prepare(recipe, base)
+    model, anchor = prepare(recipe, copy.deepcopy(base), tiny_param_groups(base))
     params = dict(model.named_parameters())
     trains = {n for n, p in params.items() if p.requires_grad}
     vision = [n for n in params if n.startswith("vision.")]

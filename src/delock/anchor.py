@@ -14,55 +14,14 @@ decay 0 (`optimizer_param_groups`): AdamW decays toward 0, i.e. away from θ_pre
 
 from __future__ import annotations
 
-import fnmatch
 import math
-import re
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Iterable, Sequence
 
 import torch
 from torch import Tensor, nn
 from torch.autograd.function import once_differentiable
 
-REGEX_PREFIX = "re:"
-
-
-# --- name patterns --------------------------------------------------------------------------
-
-
-def name_matcher(patterns: str | Iterable[str]) -> Callable[[str], bool]:
-    """A predicate over parameter names: fnmatch globs ("vision.*"), or full-match regexes ("re:…")."""
-    if isinstance(patterns, str):
-        patterns = [patterns]
-    globs, regexes = [], []
-    for p in patterns:
-        if p.startswith(REGEX_PREFIX):
-            regexes.append(re.compile(p[len(REGEX_PREFIX):]))
-        else:
-            globs.append(p)
-
-    def match(name: str) -> bool:
-        # fnmatchcase: no OS-dependent case folding; '*' also crosses dots, as a path glob would not.
-        return any(fnmatch.fnmatchcase(name, g) for g in globs) or any(r.fullmatch(name) for r in regexes)
-
-    return match
-
-
-def select_names(names: Sequence[str], include: str | Iterable[str], exclude: str | Iterable[str] = ()) -> list[str]:
-    """The names matching any `include` pattern and no `exclude` pattern, in their original order."""
-    inc, exc = name_matcher(include), name_matcher(exclude)
-    return [n for n in names if inc(n) and not exc(n)]
-
-
-def preview_names(names: Sequence[str], k: int = 8) -> str:
-    """The first k names and the count, for error messages."""
-    shown = ", ".join(names[:k])
-    return f"{shown}, … ({len(names)} in all)" if len(names) > k else shown
-
-
-def top_group(name: str, depth: int = 1) -> str:
-    """The first `depth` dotted components of a parameter name ("vision.blocks.0.q.weight" → "vision")."""
-    return ".".join(name.split(".")[:depth])
-
+from delock.params import preview_names, select_names, top_group
 
 # --- the math ------------------------------------------------------------------------------
 
@@ -232,19 +191,6 @@ def _drift_summary(names: Iterable[str], drift_sq: dict[str, float], ref_sq: dic
 # --- optimizer groups ----------------------------------------------------------------------
 
 
-def is_lora_name(name: str) -> bool:
-    """peft's adapter parameters: "….lora_A.<adapter>.weight", "….lora_B…", "….lora_embedding_A…"."""
-    return ".lora_" in name or name.startswith("lora_")
-
-
-_BASE_LAYER = re.compile(r"\.base_layer(?=\.)")
-
-
-def plain_key(name: str) -> str:
-    """The pre-LoRA name of a parameter: "<m>.base_layer.weight" → "<m>.weight"."""
-    return _BASE_LAYER.sub("", name)
-
-
 def optimizer_param_groups(
     model: nn.Module,
     anchor: DriftAnchor | None = None,
@@ -283,32 +229,3 @@ def optimizer_param_groups(
     if not groups:
         raise ValueError("the model has no trainable parameters (requires_grad is False everywhere)")
     return groups
-
-
-def param_group_table(model: nn.Module, anchor: DriftAnchor | None = None, depth: int = 1) -> str:
-    """Plain-text table per top-level name group: tensors, parameters, trainable/frozen/anchored (and LoRA) counts."""
-    anchored_ids = {id(p) for p in anchor.params} if anchor is not None else set()
-    rows: dict[str, list[int]] = {}
-    any_lora = False
-    for name, p in model.named_parameters():
-        r = rows.setdefault(top_group(name, depth), [0] * 6)
-        n = p.numel()
-        lora = is_lora_name(name)
-        any_lora |= lora
-        r[0] += 1
-        r[1] += n
-        r[2 if p.requires_grad else 3] += n
-        r[4] += n if id(p) in anchored_ids else 0
-        r[5] += n if lora else 0
-    header = ["group", "tensors", "params", "trainable", "frozen", "anchored"] + (["lora"] if any_lora else [])
-    ncol = len(header) - 1
-    total = [sum(r[i] for r in rows.values()) for i in range(6)]
-    body = [[g] + [f"{v:,}" for v in r[:ncol]] for g, r in rows.items()]
-    body.append(["total"] + [f"{v:,}" for v in total[:ncol]])
-    widths = [max(len(row[i]) for row in [header] + body) for i in range(len(header))]
-
-    def fmt(row: list[str]) -> str:
-        return "  ".join([row[0].ljust(widths[0])] + [c.rjust(w) for c, w in zip(row[1:], widths[1:])])
-
-    rule = "-" * len(fmt(header))
-    return "\n".join([fmt(header), rule, *map(fmt, body[:-1]), rule, fmt(body[-1])])

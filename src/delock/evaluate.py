@@ -266,7 +266,7 @@ class EvalRunConfig:
     remote: str | None = None             # ws://host:port of `delock serve`: the policy runs there, the suite here
     task: str | None = None               # with --remote: the task (default: the server checkpoint's)
     suite: str | None = None              # tabletop or libero (default: the run's recorded suite; --remote: tabletop)
-    noise_scale: float | None = None      # the sampler's starting noise scale (None: the suite's; `EvalConfig`)
+    noise_scale: float | None = None      # the sampler's starting noise scale (None: the suite's; docs/model_card.md "Sampling from the noise's mean")
 
 
 def run(cfg: EvalRunConfig) -> dict:
@@ -350,7 +350,7 @@ class QualityConfig:
     bar: float = 0.85
     out: Path | None = None          # JSON report (default: print only)
     threads: int = 1
-    noise_scale: float | None = None  # the sampler's starting noise scale (None: the suite's; `EvalConfig`)
+    noise_scale: float | None = None  # the sampler's starting noise scale (None: the suite's; docs/model_card.md "Sampling from the noise's mean")
     execute_steps: int = 5           # actions of each chunk executed before replanning (`EvalConfig`)
 
 

@@ -23,7 +23,7 @@ from peft import LoraConfig, inject_adapter_in_model
 from peft.tuners.lora import LoraLayer
 from torch import Tensor, nn
 
-from delock.anchor import is_lora_name, name_matcher, plain_key, preview_names
+from delock.params import is_lora_name, name_matcher, plain_key, preview_names
 
 @dataclass(frozen=True)
 class LoraGroup:

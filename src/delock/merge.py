@@ -21,7 +21,7 @@ from collections.abc import Mapping
 import torch
 from torch import Tensor
 
-from delock.anchor import name_matcher, plain_key, preview_names
+from delock.params import name_matcher, plain_key, preview_names
 
 # <module>.<factor>.<adapter>[.weight|.bias]; embedding factors are bare ParameterDict entries.
 _LORA_KEY = re.compile(r"^(?P<module>.+)\.(?P<factor>lora_(?:embedding_)?[AB]|lora_magnitude_vector)\.(?P<adapter>[^.]+)(?:\.(?:weight|bias))?$")

@@ -9,6 +9,7 @@ A run directory holds:
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
@@ -27,7 +28,7 @@ from delock.suites.registry import DEFAULT_SUITE, get_suite, suite_of
 from delock.train import TrainConfig, plot_loss_curve, train
 
 # Post-training defaults: the benchmark's heavy post-training (lr near the pre-training one,
-# many epochs over 100 demos). From bench/calibrate_posttrain.py: lock-in is complete from 250 steps;
+# many epochs over 100 demos). From experiments/calibrate_posttrain.py: lock-in is complete from 250 steps;
 # SFT reaches >= 90% on the trained prompt only on T6 (T2 80-85%, T7 55-70%; docs/results.md).
 POSTTRAIN_STEPS = 1000
 POSTTRAIN_LR = 1e-3
@@ -49,10 +50,10 @@ class PosttrainConfig:
     out: Path | None = None        # default: runs/<task>-<recipe>-s<seed>
     demos: int = 100
     data_seed: int = 0
-    steps: int = POSTTRAIN_STEPS
-    lr: float = POSTTRAIN_LR
+    steps: int = POSTTRAIN_STEPS   # lock-in is complete from 250 (experiments/calibrate_posttrain.py)
+    lr: float = POSTTRAIN_LR       # near pre-training's (experiments/calibrate_posttrain.py)
     batch_size: int = 32
-    lam: float = DEFAULT_LAMBDA    # vision-anchor λ (anchored recipes only; chosen on validation: DEFAULT_LAMBDA)
+    lam: float = DEFAULT_LAMBDA    # vision-anchor λ (anchored recipes only): reproduce's validation pick (docs/results.md)
     anchor_mode: str = "coupled"
     seed: int = 0
     threads: int = 1
@@ -109,7 +110,8 @@ def post_train(recipe: Recipe, base: TinyVLA, datasets: list, train_cfg: TrainCo
     # global RNG: seed it from the run, so a job's result does not depend on which worker ran it
     # or what ran there before.
     torch.manual_seed(train_cfg.seed)
-    model, anchor = prepare(recipe, base)
+    groups = TINY.param_groups(base)
+    model, anchor = prepare(recipe, copy.deepcopy(base), groups)
     loss_fn = None
     extra: list = []
     if recipe.spatial_forcing:
@@ -120,7 +122,7 @@ def post_train(recipe: Recipe, base: TinyVLA, datasets: list, train_cfg: TrainCo
     data = DatasetBatches(datasets, action_repr=action_repr, horizon=base.horizon)
     kwargs = {"loss_fn": loss_fn} if loss_fn is not None else {}
     model = train(model, data, train_cfg, run_dir, anchor=anchor, progress=progress,
-                  extra_parameters=extra or None, **kwargs)
+                  extra_parameters=extra or None, param_groups=groups, **kwargs)
     policy = TinyVLA(base.cfg)
     if recipe.adapter == "lora":
         save_tensors(run_dir / "adapters.safetensors", lora_state_dict(model))

@@ -65,8 +65,8 @@ class PretrainConfig:
     threads: int = 1
     image_size: int = 64           # camera images, square (the suite's renderer)
     sim_workers: int = 2           # simulator processes (LIBERO only)
-    grounding_weight: float = 5.0  # weight of the grounding loss where the data has labels (0: flow loss only)
-    first_frame_share: float = 0.25  # share of each batch at episodes' first frames (the decision frames)
+    grounding_weight: float = 5.0  # grounding loss weight where labelled (0: none; model card "Binding the concept words")
+    first_frame_share: float = 0.25  # batch share at episodes' first frames (model card "Binding the concept words")
     grip_frame_share: float = 0.0    # share at the frames just before the expert closes or opens the gripper
     instructions_per_scene: int | None = None  # tabletop: each scene under this many instructions (None: 2; LIBERO 1)
     recovery_share: float = 0.0    # tabletop: share of episodes with one executed gripper slip and its recovery

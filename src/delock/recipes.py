@@ -11,20 +11,22 @@
 | generalist_reference | full FT on broad data covering every prompt of the task's scene | same | plain |
 | spatial_forcing      | full FT + alignment of a middle prefix layer's image tokens to a frozen spatial teacher | same | plain |
 
-`prepare(recipe, model)` sets requires_grad (and injects LoRA) on a copy of the pre-trained
-model and returns the anchor when the recipe has one; the trainer does the rest.
+`prepare(recipe, model, groups)` sets requires_grad (and injects LoRA) on a model of any backend,
+whose `ParamGroups` name its parts, and returns the anchor when the recipe has one; the trainer
+does the rest.
 """
 
 from __future__ import annotations
 
-import copy
 from dataclasses import dataclass
 from typing import Literal
 
+import torch
 from torch import nn
 
 from delock.anchor import DriftAnchor
 from delock.lora import apply_lora, paper_lora_setup
+from delock.params import ParamGroups, check_patterns, name_matcher, plain_key
 
 
 @dataclass(frozen=True)
@@ -80,19 +82,38 @@ def get_recipe(name: str) -> Recipe:
     return RECIPES[name]
 
 
-def prepare(recipe: Recipe, pretrained: nn.Module) -> tuple[nn.Module, DriftAnchor | None]:
-    """A trainable copy of `pretrained` set up as the recipe says, and its anchor (or None)."""
-    model = copy.deepcopy(pretrained)
-    vision = model.vision_parameters()
-    vision_globs = ("vision.*",)
+def prepare(recipe: Recipe, model: nn.Module, groups: ParamGroups, anchor_projector: bool = False
+            ) -> tuple[nn.Module, DriftAnchor | None]:
+    """Set `model` up in place as the recipe says (any backend: its `ParamGroups` name the parts);
+    returns it (LoRA-injected for LoRA recipes) and its vision anchor (or None).
+
+    LoRA: the VLM's and the action expert's attention + FFN layers get r16/α16 and r32/α32
+    adapters, base weights frozen; the projections stay trainable, the visual encoder too unless
+    the recipe freezes it. Full fine-tune: every weight trains, the visual encoder frozen for
+    frozen_vis. Under LoRA every trained parameter is fp32 whatever the model's dtype (in bf16 an
+    AdamW update of lr 2.5e-5 on a weight of ~1e-2 rounds away; a fp32 model is unchanged); a full
+    fine-tune trains the weights in the model's dtype, as lerobot-train does.
+    """
+    vision = groups.anchored(anchor_projector)
+    check_patterns(model, vision, "vision")
     if recipe.adapter == "lora":
-        groups = model.lora_groups()
-        trainable = model.projection_patterns() + (vision_globs if recipe.vision != "frozen" else ())
-        model = apply_lora(model, paper_lora_setup(groups["vlm"], groups["action_expert"], trainable=trainable))
+        trainable = groups.projections + (vision if recipe.vision != "frozen" else ())
+        model = apply_lora(model, paper_lora_setup(groups.vlm_lora, groups.expert_lora, trainable=trainable))
+        upcast_trainable(model)
     else:
-        frozen = set(vision) if recipe.vision == "frozen" else set()
+        frozen = name_matcher(vision)
         for name, p in model.named_parameters():
-            p.requires_grad_(name not in frozen)
-    anchor = DriftAnchor(model, include=list(vision_globs)) if recipe.vision == "anchored" else None
+            p.requires_grad_(not (recipe.vision == "frozen" and frozen(plain_key(name))))
+    anchor = DriftAnchor(model, include=list(vision)) if recipe.vision == "anchored" else None
     model.train()
     return model, anchor
+
+
+def upcast_trainable(model: nn.Module) -> int:
+    """Cast every trainable floating-point parameter to fp32 in place; returns how many were cast."""
+    cast = 0
+    for p in model.parameters():
+        if p.requires_grad and p.is_floating_point() and p.dtype != torch.float32:
+            p.data = p.data.float()
+            cast += 1
+    return cast

@@ -34,10 +34,11 @@ from typing import Literal, Protocol
 import torch
 from torch import Tensor, nn
 
-from delock.anchor import DriftAnchor, optimizer_param_groups, param_group_table
+from delock.anchor import DriftAnchor, optimizer_param_groups
 from delock.checkpoint import (CheckpointError, atomic_write_bytes, atomic_write_json, load_into, load_tensors,
                                read_json, replace_dir, save_tensors)
 from delock.batches import shard_batch
+from delock.params import ParamGroups, param_table
 from delock.policy import TrainBatch
 
 
@@ -159,6 +160,7 @@ def train(
     find_unused_parameters: bool = False,
     autocast_dtype: torch.dtype | None = None,
     save_checkpoints: bool = True,
+    param_groups: ParamGroups | None = None,
 ) -> nn.Module:
     """Train `model` in place for cfg.steps steps and return it.
 
@@ -170,7 +172,8 @@ def train(
     parameters get no gradient (LeRobot's last VLM layer feeds nothing the loss sees);
     `autocast_dtype` runs the loss under torch.autocast (bf16 models, as lerobot-train does); the
     anchor's penalty always runs outside it, in fp32. `save_checkpoints=False` writes no
-    checkpoint (timing benchmarks of multi-GB models).
+    checkpoint (timing benchmarks of multi-GB models). `param_groups` (the backend's parts) sets
+    the rows of run_dir/param_groups.txt (default: one row per top-level parameter name).
     """
     from accelerate import Accelerator
     from accelerate.utils import DistributedDataParallelKwargs
@@ -221,7 +224,7 @@ def train(
             (run_dir / "metrics.jsonl").unlink()  # a run that never checkpointed starts over
         _truncate_metrics(run_dir / "metrics.jsonl", start)
         if start == 0:
-            (run_dir / "param_groups.txt").write_text(param_group_table(model, anchor=anchor) + "\n")
+            (run_dir / "param_groups.txt").write_text(param_table(model, param_groups, anchor)[0] + "\n")
     model, optimizer = accelerator.prepare(model, optimizer)
     model.train()
     end = cfg.steps if stop_after is None else min(cfg.steps, start + stop_after)

@@ -138,10 +138,10 @@ def test_state_is_normalised_when_the_published_preprocessor_lists_no_features(p
 def test_bf16_keeps_adapters_projections_and_anchor_fp32_and_small_updates_land(tmp_path):
     from delock.backends.lerobot.families import get_family
     from delock.backends.lerobot.posttrain import lerobot_loss
-    from delock.backends.lerobot.recipes import prepare
+    from delock.recipes import prepare
     from delock.backends.lerobot.testing import raw_batch, tiny_policy, tiny_processors
     from delock.backends.lerobot.data import GLOBAL_ROWS, NOISE_SEED, ROW
-    from delock.anchor import is_lora_name
+    from delock.params import is_lora_name
     from delock.recipes import get_recipe
     from delock.train import TrainConfig, train
 
@@ -150,7 +150,7 @@ def test_bf16_keeps_adapters_projections_and_anchor_fp32_and_small_updates_land(
     pre = tiny_processors(policy)[0]
     assert policy.model.paligemma_with_expert.paligemma.model.language_model.layers[0].self_attn.q_proj.weight.dtype \
         == torch.bfloat16
-    policy, anchor = prepare(get_recipe("delock"), policy, family)
+    policy, anchor = prepare(get_recipe("delock"), policy, family.groups)
     trainable = {n: p for n, p in policy.named_parameters() if p.requires_grad}
     # before: peft created bf16 adapters on the bf16 layers
     assert all(p.dtype == torch.float32 for p in trainable.values()), \
@@ -186,13 +186,13 @@ def test_the_unused_adapters_are_the_last_vlm_layers_output_path(kind, layer, un
     """DDP needs find_unused_parameters: the last VLM layer's attention output and FFN (SmolVLA: and
     its queries) feed nothing the loss sees (the expert reads the prefix's keys and values only)."""
     from delock.backends.lerobot.families import get_family
-    from delock.backends.lerobot.recipes import prepare
+    from delock.recipes import prepare
     from delock.backends.lerobot.testing import TINY_DEPTH, raw_batch, tiny_policy, tiny_processors
     from delock.recipes import get_recipe
 
     policy = tiny_policy(kind, seed=1)
     pre = tiny_processors(policy)[0]
-    policy, _ = prepare(get_recipe("delock"), policy, get_family(f"lerobot-{kind}"))
+    policy, _ = prepare(get_recipe("delock"), policy, get_family(f"lerobot-{kind}").groups)
     batch = pre(raw_batch(2, 0))
     batch["action"] = torch.rand(2, 10, 3)
     policy.train()
@@ -253,7 +253,7 @@ def test_the_memory_estimate_matches_the_tensors_of_a_tiny_step():
     equals what autograd saves on real tensors (measured the same way, on the CPU)."""
     from delock.backends.lerobot.families import get_family
     from delock.backends.lerobot.memory import estimate, saved_activation_bytes
-    from delock.backends.lerobot.recipes import prepare
+    from delock.recipes import prepare
     from delock.backends.lerobot.testing import raw_batch, tiny_config, tiny_policy, tiny_processors
     from delock.anchor import optimizer_param_groups
     from delock.recipes import get_recipe
@@ -278,7 +278,7 @@ def test_the_memory_estimate_matches_the_tensors_of_a_tiny_step():
     assert est.activations_per_sample == pytest.approx((real_saved[4] - real_saved[2]) / 2, rel=2e-2)
     assert est.activations == pytest.approx(real_saved[2], rel=2e-2)  # fixed + 2 rows, on real tensors
     assert dataclasses.replace(est, micro_batch=8).activations == pytest.approx(real_saved[8], rel=2e-2)
-    policy, anchor = prepare(recipe, policy, family)
+    policy, anchor = prepare(recipe, policy, family.groups)
     weights = sum(t.numel() * t.element_size() for t in [*policy.parameters(), *policy.buffers()])
     assert est.weights == weights
     assert est.anchor == 2 * sum(s.numel() * s.element_size() for s in anchor.snapshots)

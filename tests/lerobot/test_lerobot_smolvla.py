@@ -158,8 +158,8 @@ def _expected_lora(model: nn.Module, pattern: str, rank: int) -> int:
 
 def test_param_table_counts_match_the_model():
     from delock.anchor import optimizer_param_groups
-    from delock.backends.lerobot.recipes import param_table, prepare
-    from delock.recipes import get_recipe
+    from delock.params import param_table
+    from delock.recipes import get_recipe, prepare
 
     family = get_family("lerobot-smolvla")
     plain = tiny_policy("smolvla")
@@ -171,8 +171,8 @@ def test_param_table_counts_match_the_model():
     # is a cross-attention block, its k/v projections read the VLM's keys/values)
     for pattern in (family.vlm_lora, family.expert_lora):
         assert sum(bool(re.fullmatch(pattern, n)) for n, _ in plain.named_modules()) == 7 * 2
-    policy, anchor = prepare(get_recipe("delock"), tiny_policy("smolvla"), family)
-    table, counts = param_table(policy, family, anchor)
+    policy, anchor = prepare(get_recipe("delock"), tiny_policy("smolvla"), family.groups)
+    table, counts = param_table(policy, family.groups, anchor)
     print(table)
     assert n_vision > 0
     assert counts["vision_tower"]["params"] == counts["vision_tower"]["trainable"] == n_vision

@@ -14,9 +14,10 @@ from torch import nn  # noqa: E402
 
 from delock.anchor import optimizer_param_groups  # noqa: E402
 from delock.backends.lerobot.families import get_family  # noqa: E402
-from delock.backends.lerobot.recipes import param_table, prepare  # noqa: E402
+from delock.backends.lerobot.posttrain import check_recipe  # noqa: E402
 from delock.backends.lerobot.testing import tiny_policy  # noqa: E402
-from delock.recipes import get_recipe  # noqa: E402
+from delock.params import param_table  # noqa: E402
+from delock.recipes import get_recipe, prepare  # noqa: E402
 
 VISION = "model.paligemma_with_expert.paligemma.model.vision_tower."
 
@@ -36,8 +37,8 @@ def test_param_table_counts_match_the_model(kind):
     lora_expert = _expected_lora(plain, family.expert_lora, 32)
     # attention + FFN: 7 Linear layers per block in each backbone
     assert sum(bool(re.fullmatch(family.expert_lora, n)) for n, _ in plain.named_modules()) == 7 * 2
-    policy, anchor = prepare(get_recipe("delock"), tiny_policy(kind), family)
-    table, counts = param_table(policy, family, anchor)
+    policy, anchor = prepare(get_recipe("delock"), tiny_policy(kind), family.groups)
+    table, counts = param_table(policy, family.groups, anchor)
     print(table)
     assert counts["vision_tower"]["params"] == counts["vision_tower"]["trainable"] == n_vision
     assert counts["vision_tower"]["anchored"] == anchor.numel == n_vision
@@ -53,21 +54,22 @@ def test_param_table_counts_match_the_model(kind):
 
 def test_recipes_freeze_and_anchor_as_described():
     family = get_family("lerobot-pi05")
-    frozen, anchor = prepare(get_recipe("frozen_vis"), tiny_policy(), family)
-    counts = param_table(frozen, family)[1]
+    frozen, anchor = prepare(get_recipe("frozen_vis"), tiny_policy(), family.groups)
+    counts = param_table(frozen, family.groups)[1]
     assert anchor is None and counts["vision_tower"]["trainable"] == 0 and counts["vlm"]["lora"] > 0
-    sft, anchor = prepare(get_recipe("sft"), tiny_policy(), family)
+    sft, anchor = prepare(get_recipe("sft"), tiny_policy(), family.groups)
     assert anchor is None and all(p.requires_grad for p in sft.parameters())
-    with_proj, anchor = prepare(get_recipe("delock_no_cpg"), tiny_policy(), family, anchor_projector=True)
+    with_proj, anchor = prepare(get_recipe("delock_no_cpg"), tiny_policy(), family.groups, anchor_projector=True)
     assert any(".multi_modal_projector." in n for n in anchor.names)
 
 
 def test_bad_patterns_and_recipes_are_clear_errors():
     family = get_family("lerobot-pi05")
     with pytest.raises(ValueError, match="vision pattern 'model.nothing.\\*' matches no parameter"):
-        prepare(get_recipe("delock"), tiny_policy(), dataclasses.replace(family, vision=("model.nothing.*",)))
-    with pytest.raises(ValueError, match="not available on the LeRobot backends"):
-        prepare(get_recipe("retain"), tiny_policy(), family)
+        prepare(get_recipe("delock"), tiny_policy(), dataclasses.replace(family, vision=("model.nothing.*",)).groups)
+    with pytest.raises(ValueError, match="not available on the LeRobot backends: RETAIN picks its α"):
+        check_recipe(get_recipe("retain"))
+    assert check_recipe(get_recipe("delock")).name == "delock"
     with pytest.raises(ValueError, match="unknown LeRobot backend"):
         get_family("lerobot-act")
 
@@ -114,7 +116,7 @@ def test_merged_export_loads_in_stock_lerobot_and_cpg_holds(posttrained):
     pre, _ = load_processors(merged, str(root / "run" / "model"), tokenizer=str(root / "ckpt" / "tokenizer"))
     # base + saved adapters (+ fully trained params) == the merged export
     torch.manual_seed(0)
-    lora, _ = prepare(get_recipe("delock"), base, get_family("lerobot-pi05"))
+    lora, _ = prepare(get_recipe("delock"), base, get_family("lerobot-pi05").groups)
     missing, unexpected = lora.load_state_dict(load_file(root / "run" / "adapters.safetensors"), strict=False)
     assert not unexpected
     lora.eval()

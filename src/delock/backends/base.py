@@ -52,6 +52,9 @@ class Backend(Protocol):
     def load_run(self, run_dir: Path, record: Any, device: str | None = None) -> ChunkSampler:
         """A post-trained run (or a checkpoint directory with a record) as a chunk sampler."""
 
+    def param_groups(self, model: Any) -> Any:
+        """The model's parts (`params.ParamGroups`): what the anchor and LoRA act on, the table's rows."""
+
 
 # (observation dict, prompts, decision step) -> (N, horizon, action_dim) numpy chunk: what the
 # evaluator rolls out (`evaluate.roll_out`)

@@ -90,6 +90,11 @@ class LerobotBackend:
 
         require_lerobot()
 
+    def param_groups(self, policy: Any = None) -> Any:
+        from delock.backends.lerobot.families import get_family
+
+        return get_family(self.name).groups
+
     def load_run(self, run_dir: Path, record: Any, device: str | None = None) -> LerobotSampler:
         from delock.backends.lerobot.evaluate import load_lerobot_run
 

@@ -17,6 +17,8 @@ from typing import Any
 import torch
 from torch import Tensor
 
+from delock.params import ParamGroups
+
 _PALI = "model.paligemma_with_expert.paligemma.model"
 _ATTN_FFN = r"(self_attn\.(q|k|v|o)_proj|mlp\.(gate|up|down)_proj)"
 
@@ -48,6 +50,17 @@ class Family:
     # pi0/pi0.5's configs have `dtype` (bfloat16 keeps the vision path fp32) and `gradient_checkpointing`;
     # SmolVLA's config has neither in LeRobot 0.6
     memory_options: bool = True
+
+    @property
+    def groups(self) -> ParamGroups:
+        """The family's parts as `recipes.prepare` and the parameter table read them."""
+        return ParamGroups(vision=self.vision, projector=self.projector, vlm_lora=self.vlm_lora,
+                           expert_lora=self.expert_lora, projections=self.projections,
+                           parts=(("vision_tower", self.vision), ("projector", self.projector),
+                                  ("projections", self.projections),
+                                  # PaliGemma's / SmolVLM's language model, Gemma's / SmolVLA's expert
+                                  ("vlm", ("*.language_model.*", "*.text_model.*")),
+                                  ("action_expert", ("*.gemma_expert.*", "*.lm_expert.*"))))
 
     def policy_class(self):
         module, name = self.policy_path.split(":")

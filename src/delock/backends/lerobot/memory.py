@@ -136,8 +136,8 @@ def _depth(policy) -> int:
 
 def estimate(family, config, recipe, micro_batch: int, anchor_projector: bool = False) -> MemoryEstimate:
     """The estimate for `config` (features, dtype and checkpointing set) under `recipe`."""
-    from delock.backends.lerobot.recipes import prepare, vision_globs
-    from delock.anchor import name_matcher, plain_key
+    from delock.recipes import prepare
+    from delock.params import name_matcher, plain_key
 
     policy = meta_policy(family, config)
     checkpointing = bool(getattr(config, "gradient_checkpointing", False))
@@ -158,11 +158,11 @@ def estimate(family, config, recipe, micro_batch: int, anchor_projector: bool = 
     # prepare() would build a DriftAnchor, which reads its snapshot's values (meta tensors have
     # none): an anchored recipe trains what the free-vision one trains; the anchor is counted by name
     trains_like = dataclasses.replace(recipe, vision="train") if recipe.vision == "anchored" else recipe
-    policy, _ = prepare(trains_like, policy, family, anchor_projector)
+    policy, _ = prepare(trains_like, policy, family.groups, anchor_projector)
     trainable = [p for p in policy.parameters() if p.requires_grad]
     anchored = 0
     if recipe.vision == "anchored":
-        match = name_matcher(vision_globs(family, anchor_projector))
+        match = name_matcher(family.groups.anchored(anchor_projector))
         anchored = sum(p.numel() for n, p in policy.named_parameters() if match(plain_key(n)))
     return MemoryEstimate(weights=_nbytes(policy.parameters()) + _nbytes(policy.buffers()),
                           gradients=_nbytes(trainable), optimizer=2 * _nbytes(trainable),

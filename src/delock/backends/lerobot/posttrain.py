@@ -33,7 +33,7 @@ from accelerate import PartialState
 
 from delock.checkpoint import save_tensors
 from delock.lora import lora_state_dict
-from delock.recipes import get_recipe
+from delock.recipes import RECIPES, get_recipe
 from delock.run import SCHEMA_VERSION, RunRecord, write_record
 from delock.train import TrainConfig, train
 
@@ -135,6 +135,23 @@ def trained_state_dict(policy) -> dict:
             **{k: v.detach().clone() for k, v in policy.state_dict().items() if k in names}}
 
 
+# What the LeRobot path cannot run, and why (every other recipe runs on every family).
+UNAVAILABLE = {
+    "retain": "RETAIN picks its α on validation rollouts: a LeRobot run has no simulator of its robot here",
+    "generalist_reference": "the broad-data reference needs demos of every prompt of a suite's scene",
+    "spatial_forcing": "Spatial Forcing needs a frozen spatial teacher for the policy's image tokens",
+}
+
+
+def check_recipe(recipe):
+    """The recipe, or a clear error naming why the LeRobot backends do not run it."""
+    if recipe.name in UNAVAILABLE:
+        runnable = ", ".join(n for n in RECIPES if n not in UNAVAILABLE)
+        raise ValueError(f"recipe {recipe.name!r} is not available on the LeRobot backends: "
+                         f"{UNAVAILABLE[recipe.name]} (use {runnable})")
+    return recipe
+
+
 def _negatives(tasks: list[str], fill: str | None) -> list[str]:
     """The run's trained prompts (CPG's τ⁻): the dataset's task strings; `--train-prompt` only
     names the frames that have none."""
@@ -154,11 +171,12 @@ def run(cfg: LerobotPosttrainConfig) -> Path:
     from delock.backends.lerobot.features import describe, match_features
     from delock.backends.lerobot.families import get_family
     from delock.backends.lerobot.memory import check_fits, estimate_for
-    from delock.backends.lerobot.recipes import param_table, prepare
+    from delock.params import param_table
+    from delock.recipes import prepare
 
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
-    recipe = get_recipe(cfg.recipe)
+    recipe = check_recipe(get_recipe(cfg.recipe))
     family = get_family(cfg.backend)
     device = resolve_device(cfg.device)
     main = PartialState().is_main_process
@@ -183,19 +201,19 @@ def run(cfg: LerobotPosttrainConfig) -> Path:
     dataset = open_dataset(cfg.dataset, policy.config.chunk_size, meta.fps)  # the metadata read above
     pre, post = load_processors(policy, cfg.policy_path, meta.stats, cfg.tokenizer, match.rename_map)
     torch.manual_seed(cfg.seed)  # LoRA init draws from torch's global RNG
-    policy, anchor = prepare(recipe, policy, family, cfg.anchor_projector)
-    table, _ = param_table(policy, family, anchor)
+    policy, anchor = prepare(recipe, policy, family.groups, cfg.anchor_projector)
+    table, _ = param_table(policy, family.groups, anchor)
     say(table)
     data = LeRobotBatches(dataset, pre, num_workers=cfg.num_workers, fill_task=cfg.train_prompt,
                           pin_memory=device.type == "cuda")
     run_dir = Path(cfg.out)
     bf16 = policy.config.dtype == "bfloat16" if family.memory_options else False
     policy = train(policy, data, train_cfg, run_dir, anchor=anchor, loss_fn=lerobot_loss, progress=False,
+                   param_groups=family.groups,
                    cpu=device.type == "cpu", find_unused_parameters=True,
                    autocast_dtype=torch.bfloat16 if bf16 else None)
     if not main:
         return run_dir
-    (run_dir / "param_groups.txt").write_text(table + "\n")
     policy.eval()
     if recipe.adapter == "lora":
         save_tensors(run_dir / "adapters.safetensors", trained_state_dict(policy))

@@ -13,6 +13,7 @@ from torch import Tensor
 from delock.backends.tiny.model import TinyVLA
 from delock.checkpoint import CheckpointError
 from delock.guidance import GuidanceConfig
+from delock.params import ParamGroups
 from delock.policy import Observation, sample_chunk
 
 
@@ -47,9 +48,22 @@ def model_dir(path: str | Path) -> Path:
                           "(config.json)")
 
 
+def tiny_param_groups(model: TinyVLA) -> ParamGroups:
+    """The tiny VLA's parts: `vision.*` (θ_v), `prefix.*` (the language backbone, LoRA r16),
+    `expert.*` (the action expert, LoRA r32) and the projections that stay trainable under LoRA."""
+    lora, projections = model.lora_groups(), model.projection_patterns()
+    return ParamGroups(vision=("vision.*",), vlm_lora=lora["vlm"], expert_lora=lora["action_expert"],
+                       projections=projections,
+                       parts=(("vision", ("vision.*",)), ("projections", projections), ("vlm", ("prefix.*",)),
+                              ("action_expert", ("expert.*",))))
+
+
 @dataclass(frozen=True)
 class TinyBackend:
     name: str = "tiny"
+
+    def param_groups(self, model: TinyVLA) -> ParamGroups:
+        return tiny_param_groups(model)
 
     def check_available(self) -> None:
         return None

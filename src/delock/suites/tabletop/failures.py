@@ -10,7 +10,7 @@
     door             a door task's failure (not classified)
 
 A `GraspWatch` observes an evaluator rollout (`evaluate.run_condition(..., observer=watch)`);
-`bench/grasp_failures.py` prints the table for a checkpoint (docs/model_card.md, "The grasps that still miss").
+`experiments/grasp_failures.py` prints the table for a checkpoint (docs/model_card.md, "The grasps that still miss").
 """
 
 from __future__ import annotations

@@ -6,10 +6,10 @@ each failure from the environment's true state (`delock.suites.tabletop.failures
 passed over (within the grasp radius with the hand open, never grasped), closed short (closed on
 nothing within twice the radius), never reached, dropped (grasped; the goal never held).
 
-    python bench/grasp_failures.py                                    # the shipped generalist, T2-T4, T6, T7
-    python bench/grasp_failures.py --checkpoint runs/generalist/model --tasks T4 --trials 50
-    python bench/grasp_failures.py --tasks T4 --trace 5   # also each step of the first 5 failed trials
-    python bench/grasp_failures.py --noise-scale 1        # pi0's sampling instead of the suite's (0)
+    python experiments/grasp_failures.py                                    # the shipped generalist, T2-T4, T6, T7
+    python experiments/grasp_failures.py --checkpoint runs/generalist/model --tasks T4 --trials 50
+    python experiments/grasp_failures.py --tasks T4 --trace 5   # also each step of the first 5 failed trials
+    python experiments/grasp_failures.py --noise-scale 1        # pi0's sampling instead of the suite's (0)
 
 A trace line reads `step:distance` to the goal's object, then `o` hand open, `C` closed, `H` holding it.
 Two more columns: trials whose hand ever closed on nothing (and how many of them still succeeded:

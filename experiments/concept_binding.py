@@ -5,13 +5,13 @@ prompt of each, 150 episodes per prompt, data seed 7) and rolls it out on valida
 A model that binds the word succeeds far above chance and moves the named object; one that
 ignores it spreads its choice over the candidates ("acted on").
 
-    python bench/concept_binding.py --steps 5000                           # from scratch, base size
-    python bench/concept_binding.py --steps 5000 --set prefix_depth=4      # a deeper prefix
-    python bench/concept_binding.py --steps 5000 --set stem_channels=16,48 # 8x8 tokens per camera
-    python bench/concept_binding.py --steps 4000 --lr 5e-4 --init src/delock/assets/generalist
-    python bench/concept_binding.py --steps 5000 --grounding 1.0           # + the grounding loss
-    python bench/concept_binding.py --steps 5000 --grounding 5.0 --first-frame-share 0.25  # v3's recipe
-    python bench/concept_binding.py --steps 5000 --grounding 5.0 --first-frame-share 0.25 --unpaired
+    python experiments/concept_binding.py --steps 5000                           # from scratch, base size
+    python experiments/concept_binding.py --steps 5000 --set prefix_depth=4      # a deeper prefix
+    python experiments/concept_binding.py --steps 5000 --set stem_channels=16,48 # 8x8 tokens per camera
+    python experiments/concept_binding.py --steps 4000 --lr 5e-4 --init src/delock/assets/generalist
+    python experiments/concept_binding.py --steps 5000 --grounding 1.0           # + the grounding loss
+    python experiments/concept_binding.py --steps 5000 --grounding 5.0 --first-frame-share 0.25  # v3's recipe
+    python experiments/concept_binding.py --steps 5000 --grounding 5.0 --first-frame-share 0.25 --unpaired
 
 By default every prompt's demos use the same scene seeds (data seed 7), so each scene appears
 under each of its prompts: contrast pairs, as `delock pretrain --instructions-per-scene 2` makes

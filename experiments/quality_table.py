@@ -2,7 +2,7 @@
 markdown table the model card shows, with the count of conditions at the bar and the sum over the
 conditions the shipped generalist misses.
 
-    python bench/quality_table.py docs/generalist_quality.json runs/a/quality.json [--names v4 a]
+    python experiments/quality_table.py docs/generalist_quality.json runs/a/quality.json [--names v4 a]
 """
 
 from __future__ import annotations

@@ -5,7 +5,7 @@ noise. If the shift grows linearly in w, ŵ = 1/s restores the generalist's shif
 next to the w chosen on validation rollouts and the validation success at each, so the rule is
 judged by rollouts it never saw.
 
-    python bench/cpg_calibration.py results/<date> [--reference <generalist model dir>]
+    python experiments/cpg_calibration.py results/<date> [--reference <generalist model dir>]
 """
 
 from __future__ import annotations

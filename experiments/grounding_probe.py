@@ -7,9 +7,9 @@ held-out scenes (data seed 99) every 500 steps, next to the spread of the labels
 ignores the words scores). Separates "the architecture cannot do the lookup" from "the flow loss
 does not ask for it" (the generalist's concept-word problem, docs/model_card.md).
 
-    python bench/grounding_probe.py                            # base size, 4,000 steps
-    python bench/grounding_probe.py --set stem_channels=16,48  # 8x8 tokens per camera
-    python bench/grounding_probe.py --checkpoint src/delock/assets/generalist  # a trained head, no training
+    python experiments/grounding_probe.py                            # base size, 4,000 steps
+    python experiments/grounding_probe.py --set stem_channels=16,48  # 8x8 tokens per camera
+    python experiments/grounding_probe.py --checkpoint src/delock/assets/generalist  # a trained head, no training
 
 --checkpoint measures a pre-trained model's grounding head instead (every task whose prompt names
 one of several candidates, plus T6): the error on the named object's position at the first frames

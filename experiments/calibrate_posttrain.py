@@ -4,12 +4,13 @@ Post-trains `sft` on each task once, evaluating on validation seeds after each c
 (the LR is constant after warm-up, so the model at step k is the k-step model), and prints
 trained-prompt and novel-prompt success per step count.
 
-    python bench/calibrate_posttrain.py --tasks T2 T6 T7 --checkpoints 250 500 1000 2000
+    python experiments/calibrate_posttrain.py --tasks T2 T6 T7 --checkpoints 250 500 1000 2000
 """
 
 from __future__ import annotations
 
 import argparse
+import copy
 import json
 import time
 from pathlib import Path
@@ -18,6 +19,7 @@ import torch
 
 from delock.evaluate import EvalConfig, evaluate_policy
 from delock.posttrain import GENERALIST, base_metadata, load_policy, task_datasets
+from delock.backends.tiny.backend import tiny_param_groups
 from delock.recipes import get_recipe, prepare
 from delock.suites.spec import TASKS
 from delock.suites.tabletop import SuiteConfig
@@ -43,7 +45,7 @@ def main() -> None:
     total = max(args.checkpoints)
     rows = []
     for task in args.tasks:
-        model, anchor = prepare(recipe, base)
+        model, anchor = prepare(recipe, copy.deepcopy(base), tiny_param_groups(base))
         data = DatasetBatches(task_datasets(recipe, task, 100, 0, suite), action_repr=action_repr)
         cfg = TrainConfig(steps=total, lr=args.lr, warmup_steps=min(100, total // 10), checkpoint_every=min(args.checkpoints))
         meta = {"task": task, "negative_prompts": [TASKS[task].train_prompt], "action_repr": action_repr}

@@ -3,7 +3,7 @@ on, and guidance rescale, on post-trained runs (e.g. the locked-in SFT and DeLoc
 reproduce). Configurations are compared on validation seeds; the best one per run is then
 re-measured on the test seeds, so picking the best of many is not reported as a gain.
 
-    python bench/cpg_study.py results/<date>/runs/T6-sft-s0 results/<date>/runs/T6-delock-s0 \
+    python experiments/cpg_study.py results/<date>/runs/T6-sft-s0 results/<date>/runs/T6-delock-s0 \
         --trials 20 --out results/<date>/cpg_study
 """
 

@@ -1,7 +1,7 @@
 """Scripted-expert success per (task, condition) of the LIBERO suite, through LiberoEnv's worker processes.
 
-    .venv-libero/bin/python bench/libero_expert.py --seeds 20 --workers 2 --image-size 64
-    .venv-libero/bin/python bench/libero_expert.py --tasks T5 --seeds 5
+    .venv-libero/bin/python experiments/libero_expert.py --seeds 20 --workers 2 --image-size 64
+    .venv-libero/bin/python experiments/libero_expert.py --tasks T5 --seeds 5
 
 Prints one line per condition: successes / episodes, median steps, seconds per episode (wall time of
 the batch divided by its episodes, so with W workers it is ~1/W of one episode's duration), and

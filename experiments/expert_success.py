@@ -1,6 +1,6 @@
 """The scripted expert's success and episode length on every task, condition and the pre-training mix.
 
-    python bench/expert_success.py [--seeds 1000] [--first-seed 10000] [--grip-timing settle]
+    python experiments/expert_success.py [--seeds 1000] [--first-seed 10000] [--grip-timing settle]
 
 Prints the table of docs/suite.md ("The scripted expert"): successes, mean and range of steps
 per episode, for seeds first-seed .. first-seed + seeds - 1 (the expert's jitter from rng seed 0).
