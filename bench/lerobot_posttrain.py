@@ -66,7 +66,7 @@ def build(tiny: bool, device: str, dtype: str, checkpointing: bool):
 
 
 def timed_steps(policy, data, anchor, lam: float, steps: int, batch: int, micro: int, device: str) -> tuple[list, float]:
-    from delock.backends.lerobot.posttrain import lerobot_loss
+    from delock.backends.lerobot.loss import lerobot_loss
     from delock.train import TrainConfig, read_metrics, train
 
     cfg = TrainConfig(steps=steps, batch_size=batch, micro_batch_size=micro, lr=2.5e-5, warmup_steps=0,

@@ -27,7 +27,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "data generate": ("delock.demos:GenerateConfig:run", "write expert demos: --task T2 --episodes 100, or --pretrain N"),
     "data export-lerobot": ("delock.backends.lerobot.data:ExportConfig:run_export",
                             "write a demo dataset as a LeRobotDataset v3 (needs delock[lerobot])"),
-    "lerobot posttrain": ("delock.backends.lerobot.posttrain:LerobotPosttrainConfig:run",
+    "lerobot posttrain": ("delock.lerobot_posttrain:LerobotPosttrainConfig:run",
                           "a recipe on a LeRobot pi0.5/pi0/SmolVLA checkpoint + LeRobotDataset (needs delock[lerobot])"),
     "lerobot memory": ("delock.backends.lerobot.memory:MemoryConfig:run",
                        "estimated peak memory of a LeRobot post-training step (needs delock[lerobot]; no download)"),

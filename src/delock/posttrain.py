@@ -22,6 +22,7 @@ from delock.batches import DatasetBatches
 from delock.backends.tiny.backend import TINY
 from delock.checkpoint import CheckpointError, save_tensors
 from delock.lora import lora_state_dict, merged_state_dict
+from delock.params import ParamGroups
 from delock.recipes import Recipe, get_recipe, prepare
 from delock.run import SCHEMA_VERSION, RunRecord, checkpoint_record, write_record
 from delock.suites.registry import DEFAULT_SUITE, get_suite, suite_of
@@ -102,27 +103,41 @@ def suite_config_for(suite: str, base: TinyVLA, base_record: RunRecord, base_pat
                                    sim_workers=sim_workers)
 
 
+def train_recipe(recipe: Recipe, model, groups: ParamGroups, data, train_cfg: TrainConfig, run_dir: Path,
+                 anchor_projector: bool = False, loss_for=None, on_prepared=None, **train_kwargs):
+    """The post-training of every backend: set `model` up as the recipe says (`recipes.prepare` on
+    the backend's `ParamGroups`) and train it (`train.train`); returns (model, anchor).
+
+    LoRA adapters and heads (e.g. Spatial Forcing's projector) draw their init from torch's global
+    RNG: it is seeded from the run, so a job's result does not depend on which worker ran it or
+    what ran there before. `loss_for(model)` -> (loss_fn, extra parameters) builds a recipe's own
+    loss on the prepared model; `on_prepared(model, anchor)` sees the set-up before training.
+    """
+    torch.manual_seed(train_cfg.seed)
+    model, anchor = prepare(recipe, model, groups, anchor_projector)
+    if on_prepared is not None:
+        on_prepared(model, anchor)
+    if loss_for is not None:
+        loss_fn, extra = loss_for(model)
+        train_kwargs |= {"loss_fn": loss_fn, "extra_parameters": list(extra) or None}
+    model = train(model, data, train_cfg, run_dir, anchor=anchor, param_groups=groups, **train_kwargs)
+    return model, anchor
+
+
+def _spatial_forcing(model):
+    from delock.spatial_forcing import SpatialForcingLoss
+
+    sf = SpatialForcingLoss.for_model(model)
+    return sf, sf.projector.parameters()
+
+
 def post_train(recipe: Recipe, base: TinyVLA, datasets: list, train_cfg: TrainConfig, run_dir: Path,
                metadata: dict, action_repr: str, progress: bool = True) -> TinyVLA:
     """Train a copy of `base` as `recipe` says and save the run; returns the merged policy."""
     run_dir = Path(run_dir)
-    # LoRA adapters and heads (e.g. Spatial Forcing's projector) draw their init from torch's
-    # global RNG: seed it from the run, so a job's result does not depend on which worker ran it
-    # or what ran there before.
-    torch.manual_seed(train_cfg.seed)
-    groups = TINY.param_groups(base)
-    model, anchor = prepare(recipe, copy.deepcopy(base), groups)
-    loss_fn = None
-    extra: list = []
-    if recipe.spatial_forcing:
-        from delock.spatial_forcing import SpatialForcingLoss
-
-        sf = SpatialForcingLoss.for_model(model)
-        loss_fn, extra = sf, list(sf.projector.parameters())
     data = DatasetBatches(datasets, action_repr=action_repr, horizon=base.horizon)
-    kwargs = {"loss_fn": loss_fn} if loss_fn is not None else {}
-    model = train(model, data, train_cfg, run_dir, anchor=anchor, progress=progress,
-                  extra_parameters=extra or None, param_groups=groups, **kwargs)
+    model, anchor = train_recipe(recipe, copy.deepcopy(base), TINY.param_groups(base), data, train_cfg, run_dir,
+                                 progress=progress, loss_for=_spatial_forcing if recipe.spatial_forcing else None)
     policy = TinyVLA(base.cfg)
     if recipe.adapter == "lora":
         save_tensors(run_dir / "adapters.safetensors", lora_state_dict(model))

@@ -137,7 +137,7 @@ def test_state_is_normalised_when_the_published_preprocessor_lists_no_features(p
 
 def test_bf16_keeps_adapters_projections_and_anchor_fp32_and_small_updates_land(tmp_path):
     from delock.backends.lerobot.families import get_family
-    from delock.backends.lerobot.posttrain import lerobot_loss
+    from delock.backends.lerobot.loss import lerobot_loss
     from delock.recipes import prepare
     from delock.backends.lerobot.testing import raw_batch, tiny_policy, tiny_processors
     from delock.backends.lerobot.data import GLOBAL_ROWS, NOISE_SEED, ROW

@@ -14,7 +14,7 @@ from torch import nn  # noqa: E402
 
 from delock.anchor import optimizer_param_groups  # noqa: E402
 from delock.backends.lerobot.families import get_family  # noqa: E402
-from delock.backends.lerobot.posttrain import check_recipe  # noqa: E402
+from delock.lerobot_posttrain import check_recipe  # noqa: E402
 from delock.backends.lerobot.testing import tiny_policy  # noqa: E402
 from delock.params import param_table  # noqa: E402
 from delock.recipes import get_recipe, prepare  # noqa: E402

@@ -22,7 +22,6 @@ gradient checkpointing and micro-batches when asked. A run directory holds:
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -32,10 +31,10 @@ import torch
 from accelerate import PartialState
 
 from delock.checkpoint import save_tensors
-from delock.lora import lora_state_dict
+from delock.posttrain import train_recipe
 from delock.recipes import RECIPES, get_recipe
 from delock.run import SCHEMA_VERSION, RunRecord, write_record
-from delock.train import TrainConfig, train
+from delock.train import TrainConfig
 
 
 @dataclass(frozen=True)
@@ -94,47 +93,6 @@ class LerobotPosttrainConfig:
                            anchor_lambda=self.lam if anchored else 0.0, micro_batch_size=self.micro_batch_size)
 
 
-@contextlib.contextmanager
-def row_noise(model, batch: dict):
-    """While open, the policy's flow noise and flow times are those of the batch's rows in the
-    step's global batch (`data.ROW`): drawn by LeRobot's own samplers for all `GLOBAL_ROWS` rows
-    from the step's seed, then sliced, so a row's noise is the same on one process or several,
-    whole or in micro-batches. `model` is the flow model (`policy.model`), shadowed for the call."""
-    from delock.backends.lerobot.cpg import shadowed
-    from delock.backends.lerobot.data import GLOBAL_ROWS, NOISE_SEED, ROW
-
-    rows, seed, total = batch.pop(ROW), int(batch.pop(NOISE_SEED)), int(batch.pop(GLOBAL_ROWS))
-    sample_noise, sample_time = model.sample_noise, model.sample_time
-
-    def drawn(fn, *args):
-        with torch.random.fork_rng(devices=[]):  # the global RNG LeRobot draws from, forked and seeded
-            torch.manual_seed(seed + (fn is sample_time))
-            return fn(*args)
-
-    noise = lambda shape, device: drawn(sample_noise, (total, *shape[1:]), "cpu")[rows].to(device)  # noqa: E731
-    time = lambda bsize, device: drawn(sample_time, total, "cpu")[rows].to(device)  # noqa: E731
-    with shadowed(model, "sample_noise", noise), shadowed(model, "sample_time", time):
-        yield
-
-
-def lerobot_loss(model, batch: dict, generator: torch.Generator):
-    """LeRobot's own flow loss (`policy.forward(batch)`), its noise and flow times a function of
-    (seed, step, row) (`row_noise`). `model` may be DDP-wrapped."""
-    policy = getattr(model, "module", model)
-    batch = dict(batch)
-    with row_noise(policy.model, batch):
-        loss, info = model(batch)
-    return loss, {"lerobot_loss": float(info["loss"])} if "loss" in info else {}
-
-
-def trained_state_dict(policy) -> dict:
-    """What a LoRA run changed: the adapters plus the fully trained parameters (vision tower when
-    trainable, projections), under the LoRA model's names; the base checkpoint holds the rest."""
-    names = {n for n, p in policy.named_parameters() if p.requires_grad}
-    return {**lora_state_dict(policy),
-            **{k: v.detach().clone() for k, v in policy.state_dict().items() if k in names}}
-
-
 # What the LeRobot path cannot run, and why (every other recipe runs on every family).
 UNAVAILABLE = {
     "retain": "RETAIN picks its α on validation rollouts: a LeRobot run has no simulator of its robot here",
@@ -168,11 +126,11 @@ def run(cfg: LerobotPosttrainConfig) -> Path:
     from delock.backends.lerobot.checkpoints import (export_merged, load_config, load_policy, load_processors,
                                                      resolve_checkpointing, resolve_device, resolve_dtype)
     from delock.backends.lerobot.data import LeRobotBatches, dataset_tasks, open_dataset, open_metadata, suite_meta
+    from delock.backends.lerobot.loss import lerobot_loss, trained_state_dict
     from delock.backends.lerobot.features import describe, match_features
     from delock.backends.lerobot.families import get_family
     from delock.backends.lerobot.memory import check_fits, estimate_for
     from delock.params import param_table
-    from delock.recipes import prepare
 
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
@@ -200,18 +158,15 @@ def run(cfg: LerobotPosttrainConfig) -> Path:
     policy, family = load_policy(cfg.backend, cfg.policy_path, device, config)
     dataset = open_dataset(cfg.dataset, policy.config.chunk_size, meta.fps)  # the metadata read above
     pre, post = load_processors(policy, cfg.policy_path, meta.stats, cfg.tokenizer, match.rename_map)
-    torch.manual_seed(cfg.seed)  # LoRA init draws from torch's global RNG
-    policy, anchor = prepare(recipe, policy, family.groups, cfg.anchor_projector)
-    table, _ = param_table(policy, family.groups, anchor)
-    say(table)
     data = LeRobotBatches(dataset, pre, num_workers=cfg.num_workers, fill_task=cfg.train_prompt,
                           pin_memory=device.type == "cuda")
     run_dir = Path(cfg.out)
     bf16 = policy.config.dtype == "bfloat16" if family.memory_options else False
-    policy = train(policy, data, train_cfg, run_dir, anchor=anchor, loss_fn=lerobot_loss, progress=False,
-                   param_groups=family.groups,
-                   cpu=device.type == "cpu", find_unused_parameters=True,
-                   autocast_dtype=torch.bfloat16 if bf16 else None)
+    policy, anchor = train_recipe(recipe, policy, family.groups, data, train_cfg, run_dir,
+                                  anchor_projector=cfg.anchor_projector, loss_fn=lerobot_loss, progress=False,
+                                  cpu=device.type == "cpu", find_unused_parameters=True,
+                                  autocast_dtype=torch.bfloat16 if bf16 else None,
+                                  on_prepared=lambda model, anchor: say(param_table(model, family.groups, anchor)[0]))
     if not main:
         return run_dir
     policy.eval()
