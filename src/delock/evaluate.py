@@ -234,26 +234,6 @@ def novel_conditions(task: str) -> list[str]:
     return [c.name for c in TASKS[task].conditions() if c.is_novel]
 
 
-def sweep_guidance(model, meta: RunRecord | Mapping[str, Any], scales: Sequence[float],
-                   trials: int) -> dict[float, float]:
-    """Validation success on the novel prompts for each w (w only acts when τ⁺ ≠ τ⁻)."""
-    meta = as_record(meta)
-    names = novel_conditions(meta.task)
-    if not names:
-        return {}
-    cfg = EvalConfig(trials=trials, split="validation")
-    out = {}
-    for w in scales:
-        res = evaluate_policy(model, meta, cfg, w, conditions=names)
-        out[w] = sum(r.successes for r in res) / sum(r.trials for r in res)
-    return out
-
-
-def pick_best(scores: dict[float, float], prefer: float) -> float:
-    """Highest validation score; ties go to the value closest to `prefer` (the safe default)."""
-    return max(scores, key=lambda k: (round(scores[k], 9), -abs(k - prefer)))
-
-
 @dataclass(frozen=True)
 class EvalRunConfig:
     """Evaluate a post-trained run on the test seeds (in process, or against a `delock serve` server)."""

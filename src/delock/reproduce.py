@@ -152,91 +152,95 @@ def jobs_for(cfg: ReproduceConfig) -> list[Job]:
 
 
 def run_job(job: Job, cfg: ReproduceConfig) -> dict:
-    """Post-train, choose w / α on validation, evaluate on test. Runs in a worker process."""
+    """One benchmark job, in a worker process: data → train → select → evaluate → record."""
     import torch
 
-    from delock.backends.tiny import TinyVLA
-    from delock.evaluate import EvalConfig, evaluate_policy, novel_conditions, pick_best, sweep_guidance
-    from delock.merge import interpolate_state_dicts
-    from delock.posttrain import GENERALIST, base_metadata, load_policy, post_train, suite_config_for, task_datasets
+    from delock.evaluate import EvalConfig, evaluate_policy
+    from delock.posttrain import load_policy
     from delock.recipes import get_recipe
-    from delock.suites.spec import TASKS
-    from delock.train import TrainConfig
+    from delock.selection import select, success_rate
 
     torch.set_num_threads(1)
     t0 = time.time()
     recipe = get_recipe(job.recipe)
     base = load_policy(cfg.base)
-    action_repr = base_metadata(cfg.base).action_repr
-    # the suite's config from the base (checks the base was pre-trained on this suite)
-    suite = suite_config_for(cfg.suite, base, base_metadata(cfg.base), cfg.base, cfg.sim_workers)
-    spec = TASKS[job.task]
+    train_dir, shared, lam = train_job(job, cfg, recipe, base)
     run_dir = Path(cfg.out) / "runs" / job.name
+    policy, record = copy_run(train_dir, run_dir, job)
+    t_train = time.time() - t0
+    common = {"job": dataclasses.asdict(job), "training": train_dir.name, "shared_training": shared,
+              "vision_drift": record.get("vision_drift")}
+    if job.lam is not None:  # a λ-sweep job: validation seeds only, every condition
+        res = evaluate_policy(policy, record, EvalConfig(trials=cfg.val_trials, split="validation"))
+        return write_job(cfg, job, {**common, "validation": success_rate(res), "total_seconds": round(time.time() - t0, 1),
+                                    "conditions": [r.to_dict(with_trials=False) for r in res]})
+    selection = select(recipe, policy, base, record, cfg.guidance_scales, cfg.val_trials)
+    policy = apply_selection(run_dir, policy, base, record, selection)
+    results = evaluate_policy(policy, record, EvalConfig(trials=cfg.trials, split="test"), selection.guidance_scale)
+    return write_job(cfg, job, {**common, "selection": selection.to_json(), "train_seconds": round(t_train, 1),
+                                "total_seconds": round(time.time() - t0, 1), "steps": cfg.steps, "lam": lam,
+                                "final_loss": _final_loss(run_dir), "conditions": [r.to_dict() for r in results]})
+
+
+def train_job(job: Job, cfg: ReproduceConfig, recipe, base) -> tuple[Path, bool, float]:
+    """The job's training in trainings/<name>/: trained here, or reused when another job of the same
+    training finished it (or resumed from its checkpoint when one was interrupted). Returns the
+    directory, whether it was shared, and the anchor λ it trained with."""
+    from delock.backends.tiny.generalist import GENERALIST
+    from delock.posttrain import base_metadata, post_train, suite_config_for, task_datasets
+    from delock.suites.spec import TASKS
+    from delock.train import TrainConfig
+
     train_dir = Path(cfg.out) / "trainings" / training_name(job, cfg)
+    lam = (cfg.lam if job.lam is None else job.lam) if recipe.vision == "anchored" else 0.0
     train_cfg = TrainConfig(steps=cfg.steps, batch_size=32, lr=1e-3, seed=job.seed,
-                            warmup_steps=min(100, cfg.steps // 10),
-                            anchor_lambda=(cfg.lam if job.lam is None else job.lam) if recipe.vision == "anchored" else 0.0)
+                            warmup_steps=min(100, cfg.steps // 10), anchor_lambda=lam)
     shared = (train_dir / "metadata.json").exists()  # post_train writes it last: the training is complete
-    if not shared:  # an interrupted training resumes from its checkpoint
+    if not shared:
+        base_record = base_metadata(cfg.base)
+        # the suite's config from the base (checks the base was pre-trained on this suite)
+        suite = suite_config_for(cfg.suite, base, base_record, cfg.base, cfg.sim_workers)
+        spec = TASKS[job.task]
         # Demo data depends on the training seed too, so seeds differ in data and in optimization.
         datasets = task_datasets(recipe, job.task, cfg.demos, 1000 * job.seed, suite)
         meta = {"task": job.task, "trained_prompt": spec.train_prompt, "negative_prompts": [spec.train_prompt],
                 "base": "generalist" if Path(cfg.base) == GENERALIST else str(cfg.base), "demos": cfg.demos,
                 "data_seed": 1000 * job.seed, "suite": cfg.suite}
-        post_train(recipe, base, datasets, train_cfg, train_dir, meta, action_repr, progress=False)
-    policy = load_policy(train_dir / "model")
-    meta = read_record(train_dir).replace(recipe=job.recipe)
-    _copy_run(train_dir, run_dir, policy, meta)
-    t_train = time.time() - t0
-    if job.lam is not None:  # a λ-sweep job: validation seeds only, every condition
-        res = evaluate_policy(policy, meta, EvalConfig(trials=cfg.val_trials, split="validation"))
-        out = {"job": dataclasses.asdict(job), "validation": sum(r.successes for r in res) / sum(r.trials for r in res),
-               "vision_drift": meta.get("vision_drift"), "total_seconds": round(time.time() - t0, 1),
-               "training": train_dir.name, "shared_training": shared,
-               "conditions": [r.to_dict(with_trials=False) for r in res]}
-        atomic_write_json(Path(cfg.out) / "jobs" / job.path, out)
-        return out
-
-    selection: dict = {}
-    w = 1.0
-    if recipe.cpg and novel_conditions(job.task):
-        sweep = sweep_guidance(policy, meta, cfg.guidance_scales, cfg.val_trials)
-        w = pick_best(sweep, prefer=1.0)
-        selection["guidance_sweep"] = {f"{k:g}": v for k, v in sweep.items()}
-    if recipe.merge_alphas:
-        scores = {}
-        for alpha in recipe.merge_alphas:
-            merged = TinyVLA(base.cfg)
-            merged.load_state_dict(interpolate_state_dicts(policy.state_dict(), base.state_dict(), alpha))
-            res = evaluate_policy(merged.eval(), meta, EvalConfig(trials=cfg.val_trials, split="validation"))
-            scores[alpha] = sum(r.successes for r in res) / sum(r.trials for r in res)
-        alpha = pick_best(scores, prefer=1.0)
-        finetuned = load_policy(run_dir / "model")
-        finetuned.save_pretrained(run_dir / "model_finetuned", metadata=meta.to_json())
-        policy = TinyVLA(base.cfg)
-        policy.load_state_dict(interpolate_state_dicts(finetuned.state_dict(), base.state_dict(), alpha))
-        policy.eval().save_pretrained(run_dir / "model", metadata=meta.replace(retain_alpha=alpha).to_json())
-        selection["alpha_sweep"] = {f"{k:g}": v for k, v in scores.items()}
-        selection["alpha"] = alpha
-    selection["guidance_scale"] = w
-    # Record the chosen w with the run, so `delock eval` and `delock serve` use it by default.
-    write_record(run_dir, meta.replace(guidance_scale=w, retain_alpha=selection.get("alpha")))
-    results = evaluate_policy(policy, meta, EvalConfig(trials=cfg.trials, split="test"), w)
-    out = {"job": dataclasses.asdict(job), "selection": selection, "training": train_dir.name,
-           "shared_training": shared, "train_seconds": round(t_train, 1),
-           "total_seconds": round(time.time() - t0, 1), "steps": cfg.steps, "lam": train_cfg.anchor_lambda,
-           "final_loss": _final_loss(run_dir), "vision_drift": meta.get("vision_drift"),
-           "conditions": [r.to_dict() for r in results]}
-    atomic_write_json(Path(cfg.out) / "jobs" / job.path, out)
-    return out
+        post_train(recipe, base, datasets, train_cfg, train_dir, meta, base_record.action_repr, progress=False)
+    return train_dir, shared, lam
 
 
-def _copy_run(train_dir: Path, run_dir: Path, policy, record: RunRecord) -> None:
+def copy_run(train_dir: Path, run_dir: Path, job: Job):
     """runs/<job>/: the shared training's logs and adapters, and its model under this job's record."""
+    from delock.posttrain import load_policy
+
+    policy = load_policy(train_dir / "model")
+    record = read_record(train_dir).replace(recipe=job.recipe)
     shutil.copytree(train_dir, run_dir, ignore=shutil.ignore_patterns("checkpoint", "model", "metadata.json"),
                     dirs_exist_ok=True)
     policy.save_pretrained(run_dir / "model", metadata=record.to_json())
     write_record(run_dir, record)
+    return policy, record
+
+
+def apply_selection(run_dir: Path, policy, base, record: RunRecord, selection):
+    """Write the choices into the run (so `delock eval` / `delock serve` use them by default): the
+    chosen w in its record; for RETAIN the fine-tune kept as model_finetuned/ and model/ replaced by
+    the merge at the chosen α. Returns the policy the test seeds evaluate."""
+    from delock.selection import merged
+
+    if selection.alpha is not None:
+        policy.save_pretrained(run_dir / "model_finetuned", metadata=record.to_json())
+        policy = merged(policy, base, selection.alpha)
+        policy.save_pretrained(run_dir / "model", metadata=record.replace(retain_alpha=selection.alpha).to_json())
+    write_record(run_dir, record.replace(guidance_scale=selection.guidance_scale, retain_alpha=selection.alpha))
+    return policy
+
+
+def write_job(cfg: ReproduceConfig, job: Job, report: dict) -> dict:
+    """jobs/<name>.json, atomically (a finished job is skipped on resume)."""
+    atomic_write_json(Path(cfg.out) / "jobs" / job.path, report)
+    return report
 
 
 def _run_group(jobs: list[Job], cfg: ReproduceConfig) -> list[dict]:
@@ -276,13 +280,13 @@ def base_results(cfg: ReproduceConfig) -> dict:
 
 def choose_lambda(out: Path, cfg: ReproduceConfig) -> float:
     """λ with the best mean validation success over the sweep tasks (ties: the smaller λ)."""
-    from delock.evaluate import pick_best
+    from delock.selection import choose
 
     scores = {}
     for lam in cfg.lam_sweep:
         rows = [read_json(Path(out) / "jobs" / Job("delock_no_cpg", t, 0, lam).path) for t in cfg.lam_tasks]
         scores[lam] = sum(r["validation"] for r in rows) / len(rows)
-    chosen = pick_best(scores, prefer=min(cfg.lam_sweep))
+    chosen = choose(scores, prefer=min(cfg.lam_sweep))
     atomic_write_json(Path(out) / "lam_sweep.json", {"scores": {f"{k:g}": v for k, v in scores.items()},
                                                       "tasks": list(cfg.lam_tasks), "chosen": chosen})
     return chosen

@@ -1,0 +1,43 @@
+"""What a recipe tunes on validation seeds (`delock.selection`): ties go to the safe value, a recipe
+that tunes nothing evaluates nothing, RETAIN's merge is exact at its ends."""
+
+import pytest
+import torch
+
+from delock.backends.tiny import TinyVLA, TinyVLAConfig
+from delock.pretrain import vocabulary
+from delock.recipes import get_recipe
+from delock.selection import Selection, choose, merged, select
+
+
+def test_choose_takes_the_best_and_breaks_ties_toward_the_safe_value():
+    assert choose({1.0: 0.5, 1.5: 0.7, 2.0: 0.7}, prefer=1.0) == 1.5
+    assert choose({1.0: 0.5, 2.0: 0.5}, prefer=1.0) == 1.0
+    assert choose({1e-6: 0.6, 1e-2: 0.73, 1.0: 0.73}, prefer=1e-6) == 1e-2  # λ: ties to the smallest
+
+
+def test_a_recipe_that_tunes_nothing_evaluates_nothing():
+    # policy and base are never touched: sft has no w and no α to choose
+    assert select(get_recipe("sft"), None, None, {"task": "T6"}, (1.0, 2.0), trials=2) == Selection()
+    assert Selection().to_json() == {"guidance_scale": 1.0}
+    full = Selection(2.0, {1.0: 0.5, 2.0: 0.75}, 0.5, {0.25: 0.6, 0.5: 0.7})
+    assert full.to_json() == {"guidance_sweep": {"1": 0.5, "2": 0.75}, "alpha_sweep": {"0.25": 0.6, "0.5": 0.7},
+                              "alpha": 0.5, "guidance_scale": 2.0}
+
+
+def test_the_merge_is_the_base_at_zero_and_the_fine_tune_at_one():
+    torch.manual_seed(0)
+    base = TinyVLA(TinyVLAConfig.preset("debug", words=vocabulary([])))
+    tuned = TinyVLA(base.cfg)
+    for a, b in ((0.0, base), (1.0, tuned)):
+        m = merged(tuned, base, a)
+        assert not m.training and all(torch.equal(m.state_dict()[k], b.state_dict()[k]) for k in b.state_dict())
+    half = merged(tuned, base, 0.5).state_dict()
+    k = next(k for k in half if k.startswith("vision."))
+    torch.testing.assert_close(half[k], (tuned.state_dict()[k] + base.state_dict()[k]) / 2)
+
+
+@pytest.mark.parametrize("name, tunes", [("delock", "w"), ("retain", "alpha"), ("delock_no_cpg", None)])
+def test_each_recipe_says_what_it_tunes(name, tunes):
+    recipe = get_recipe(name)
+    assert bool(recipe.cpg) == (tunes == "w") and bool(recipe.merge_alphas) == (tunes == "alpha")
