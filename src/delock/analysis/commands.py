@@ -142,10 +142,11 @@ def counterfactual(cfg: ReplayConfig) -> dict:
 
 @dataclass(frozen=True)
 class MeterConfig:
-    """Lock-in meter: how far chunks move toward the novel goal when only the prompt changes, vs the generalist."""
+    """Lock-in meter: how far chunks move toward the novel goal when only the prompt changes, vs the generalist.
+    On a LeRobot run: how far they move at all, on frames of its own dataset, vs its base checkpoint."""
 
     checkpoint: Path | None = None
-    reference: Path | None = None          # default: the shipped generalist
+    reference: Path | None = None          # default: the shipped generalist (a LeRobot run: its base checkpoint)
     task: str = ""                         # default: the run's task (every task with novel prompts for a generalist)
     novel: tuple[str, ...] = ()            # novel conditions (default: all of the task's)
     scale: float = 1.0                     # CPG w for the novel prompt (1 = plain)
@@ -155,16 +156,64 @@ class MeterConfig:
     dataset: Path | None = None            # frames from a demo dataset of the task instead of fresh scenes
     out: Path | None = None                # JSON report
     threads: int = 1
+    prompt: tuple[str, ...] = ()           # LeRobot run: the new instructions to test (τ⁺)
+    trained: str | None = None             # LeRobot run: τ⁻ (default: the run's one trained prompt)
+    frames: int = 32                       # LeRobot run: frames drawn from its dataset
 
     def __post_init__(self) -> None:
         _check_task(self.task)
         if self.scale < 0:
             raise ValueError("scale must be >= 0")
-        if self.episodes < 1 or self.frames_per_episode < 1:
-            raise ValueError("episodes and frames_per_episode must be >= 1")
+        if self.episodes < 1 or self.frames_per_episode < 1 or self.frames < 1:
+            raise ValueError("episodes, frames_per_episode and frames must be >= 1")
+
+
+def _run_backend(checkpoint: Path | None):
+    """The run's record and backend when the backend meters on the run's own data (a LeRobot run)."""
+    from delock.backends.registry import get_backend
+    from delock.run import has_record, read_record
+
+    if checkpoint is None or not has_record(checkpoint):
+        return None
+    record = read_record(checkpoint)
+    backend = get_backend(record.backend)
+    return (record, backend) if hasattr(backend, "load_reference") else None
+
+
+def sensitivity_meter(cfg: MeterConfig, record, backend) -> list[dict]:
+    """`delock analyze meter` on a run of a backend without a simulator here (`analysis/sensitivity.py`)."""
+    from delock.analysis.sensitivity import prompt_sensitivity
+    from delock.run import load_run
+
+    trained = cfg.trained or record.trained_prompt
+    if trained is None:
+        raise ValueError(f"the run has several trained prompts {list(record.negative_prompts)}: pass --trained")
+    if not cfg.prompt:
+        raise ValueError("pass --prompt '<new instruction>' (one or more): the instructions to test against "
+                         f"the trained {trained!r}")
+    if trained in cfg.prompt:
+        raise ValueError(f"the new prompt {trained!r} is the trained one: nothing to measure")
+    backend.check_available()
+    run, _ = load_run(cfg.checkpoint)
+    reference = load_run(cfg.reference)[0] if cfg.reference is not None else backend.load_reference(record)
+    frames, _ = backend.dataset_frames(record, run, cfg.frames, seed=cfg.seed)
+    rows = [r.to_dict() for r in prompt_sensitivity(run, reference, frames, trained, cfg.prompt, cfg.scale)]
+    print(f"{cfg.checkpoint} vs its base (w = {cfg.scale:g}, {rows[0]['frames']} frames of its dataset, τ⁻ = {trained!r})"
+          "\n| new prompt | shift | base shift | sensitivity |\n|---|---|---|---|")
+    for r in rows:
+        ratio = "n/a" if math.isnan(r["ratio"]) else f"{r['ratio']:.2f}"
+        print(f"| {r['prompt']} | {r['shift']:.4f} | {r['reference_shift']:.4f} | {ratio} |")
+    if cfg.out:
+        atomic_write_json(Path(cfg.out), {"checkpoint": str(cfg.checkpoint), "trained": trained, "scale": cfg.scale,
+                                          "rows": rows})
+    return rows
 
 
 def meter(cfg: MeterConfig) -> list[dict]:
+    found = _run_backend(cfg.checkpoint)
+    if found is not None:
+        torch.set_num_threads(cfg.threads)
+        return sensitivity_meter(cfg, *found)
     from delock.analysis.checkpoints import load_checkpoint
     from delock.analysis.meter import dataset_frames, lockin_meter, meter_frames
     from delock.suites import TASKS

@@ -95,6 +95,19 @@ class LerobotBackend:
 
         return get_family(self.name).groups
 
+    def load_reference(self, record: Any, device: str | None = None) -> LerobotSampler:
+        """The checkpoint the run was post-trained from, as the run's training loaded it."""
+        from delock.backends.lerobot.evaluate import load_lerobot_base
+
+        self.check_available()
+        return LerobotSampler(load_lerobot_base(record, device))
+
+    def dataset_frames(self, record: Any, sampler: LerobotSampler, count: int, seed: int = 0):
+        """Frames of the run's own dataset (numpy observation) and their task strings."""
+        from delock.backends.lerobot.evaluate import dataset_frames
+
+        return dataset_frames(record, sampler.cameras, count, seed)
+
     def load_run(self, run_dir: Path, record: Any, device: str | None = None) -> LerobotSampler:
         from delock.backends.lerobot.evaluate import load_lerobot_run
 

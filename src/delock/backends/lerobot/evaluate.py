@@ -97,3 +97,42 @@ def load_lerobot_run(run_dir: str | Path, meta, device: str | None = None) -> Le
     pre, post = load_processors(policy, str(model_dir), tokenizer=str(tokenizer) if tokenizer.is_dir() else None,
                                 rename_map=meta.get("rename_map"))
     return LerobotRun(policy.eval(), pre, post, meta.get("cameras"))
+
+
+def load_lerobot_base(record, device: str | None = None) -> LerobotRun:
+    """The checkpoint a run was post-trained from (`policy_path`), loaded as the run's training loaded
+    it: features matched to the run's dataset (with its rename map), the dataset's statistics in its
+    normaliser, the run's tokenizer (the offline lock-in meter's reference)."""
+    from delock.backends.lerobot.checkpoints import load_config, load_policy, load_processors
+    from delock.backends.lerobot.data import open_metadata
+    from delock.backends.lerobot.features import match_features
+
+    policy_path, dataset = record.get("policy_path"), record.get("dataset")
+    if policy_path is None or dataset is None:
+        raise ValueError("the run records no policy_path / dataset: is it a `delock lerobot posttrain` run?")
+    meta = open_metadata(dataset)
+    config = load_config(record.backend, policy_path)
+    match = match_features(config, meta.features, record.get("rename_map") or {})
+    config.input_features, config.output_features = match.input_features, match.output_features
+    policy, _ = load_policy(record.backend, policy_path, device, config)
+    tokenizer = (record.get("config") or {}).get("tokenizer")
+    pre, post = load_processors(policy, policy_path, meta.stats, None if tokenizer in (None, "None") else tokenizer,
+                                match.rename_map)
+    return LerobotRun(policy.eval(), pre, post, record.get("cameras"))
+
+
+def dataset_frames(record, cameras, count: int, seed: int = 0) -> tuple[dict, list[str]]:
+    """`count` frames of the run's own LeRobotDataset (drawn without replacement from `seed`) as the
+    env's numpy observation (uint8 HWC images, float state), with their task strings."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from delock.backends.lerobot.data import _repo_and_root
+
+    repo_id, root = _repo_and_root(record.get("dataset"))
+    ds = LeRobotDataset(repo_id, root=root)
+    rows = np.random.default_rng(seed).choice(len(ds), size=min(count, len(ds)), replace=False)
+    items = [ds[int(i)] for i in sorted(rows)]
+    images = {c: np.stack([(it[IMAGE_KEY + c].permute(1, 2, 0).numpy() * 255).round().astype(np.uint8) for it in items])
+              for c in cameras}
+    state = np.stack([it[STATE_KEY].numpy() for it in items]).astype(np.float32)
+    return {"images": images, "state": state}, [it["task"] for it in items]
