@@ -107,7 +107,9 @@ def test_tiny_model_with_the_prompt_zeroed_reads_zero():
         m.prefix.text_pos.zero_()
     for w in (1.0, 2.0):
         s = measure(m, frames, "absolute", 0.1, scale=w)
-        assert (s.toward, s.magnitude) == (0.0, 0.0)
+        # zero in exact arithmetic; on several CPU threads the two prompts' rows of one batch may
+        # reduce in different orders (~1e-8 apart), so the check is to float rounding
+        assert s.toward == pytest.approx(0.0, abs=1e-6) and s.magnitude == pytest.approx(0.0, abs=1e-6)
 
 
 def test_frames_are_taken_where_the_goals_part():
