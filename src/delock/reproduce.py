@@ -26,7 +26,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from delock.checkpoint import atomic_write_bytes, atomic_write_json, read_json
-from delock.run import RunRecord, read_record, write_record
+from delock.run import RunRecord, has_record, read_record, write_record
 from delock.suites.registry import DEFAULT_SUITE, get_suite
 
 ALL_TASKS = ("T1", "T2", "T3", "T4", "T5", "T6", "T7", "T8")
@@ -195,7 +195,7 @@ def train_job(job: Job, cfg: ReproduceConfig, recipe, base) -> tuple[Path, bool,
     lam = (cfg.lam if job.lam is None else job.lam) if recipe.vision == "anchored" else 0.0
     train_cfg = TrainConfig(steps=cfg.steps, batch_size=32, lr=1e-3, seed=job.seed,
                             warmup_steps=min(100, cfg.steps // 10), anchor_lambda=lam)
-    shared = (train_dir / "metadata.json").exists()  # post_train writes it last: the training is complete
+    shared = has_record(train_dir)  # post_train writes the record last: the training is complete
     if not shared:
         base_record = base_metadata(cfg.base)
         # the suite's config from the base (checks the base was pre-trained on this suite)

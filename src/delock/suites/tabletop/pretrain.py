@@ -80,6 +80,11 @@ BROAD_MIXES: Mapping[str, BroadMix] = MappingProxyType({
     "shapes": BroadMix(bare_share=0.6, place_max_objects=5, contrast_weights={
         "colour": 0.2, "kind": 0.4, "side": 0.08, "height": 0.02, "order": 0.05, "label": 0.15, "distractors": 0.1,
     }),
+    # a stage-1 mix: colour keeps most of its uniform share (v7f, shapes from scratch, lost 40 colour
+    # cells) while colourable kinds are named bare beside same-colour look-alikes from the start
+    "colour_kinds": BroadMix(bare_share=0.6, place_max_objects=5, contrast_weights={
+        "colour": 0.4, "kind": 0.35, "side": 0.06, "height": 0.02, "order": 0.05, "label": 0.1, "distractors": 0.02,
+    }),
 })
 
 
