@@ -80,14 +80,14 @@ class DiagnoseConfig:
 def run(cfg: DiagnoseConfig) -> dict:
     import torch
 
-    from delock.backends.tiny import TinyVLA
+    from delock.backends.tiny.backend import TINY
     from delock.batches import observation_from_numpy
     from delock.policy import sample_chunk
     from delock.run import checkpoint_record
     from delock.suites.tabletop.suite import TABLETOP
 
     torch.set_num_threads(cfg.threads)
-    model = TinyVLA.from_pretrained(cfg.checkpoint)
+    model = TINY.load_base(cfg.checkpoint)
     action_repr = checkpoint_record(cfg.checkpoint).action_repr
     data = TABLETOP.generate_demos(cfg.source, cfg.episodes, cfg.seed, TABLETOP.config(action_repr=action_repr))
     batch = data.sample_batch(np.random.default_rng(cfg.seed), cfg.frames, horizon=model.horizon, action_repr=action_repr)

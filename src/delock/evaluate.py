@@ -335,13 +335,13 @@ class QualityConfig:
 
 
 def quality(cfg: QualityConfig) -> list[ConditionResult]:
-    from delock.backends.tiny import TinyVLA
+    from delock.backends.tiny.backend import TINY
     from delock.backends.tiny.generalist import GENERALIST
     from delock.run import checkpoint_record
 
     torch.set_num_threads(cfg.threads)
     path = Path(cfg.checkpoint or GENERALIST)
-    model = TinyVLA.from_pretrained(path)
+    model = TINY.load_base(path)
     eval_cfg = EvalConfig(trials=cfg.trials, split=cfg.split, noise_scale=cfg.noise_scale, execute_steps=cfg.execute_steps)
     record = checkpoint_record(path)
     suite = record.suite

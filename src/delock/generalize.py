@@ -190,12 +190,12 @@ def _load_part(path: Path, identity: dict) -> list[CellResult] | None:
 def checkpoint_policy(checkpoint: Path | None, eval_cfg: EvalConfig):
     """A tiny-backend checkpoint (default: the shipped generalist) as a plain chunk policy, and the
     suite config it was trained for (its image size and action representation)."""
-    from delock.backends.tiny import TinyVLA
+    from delock.backends.tiny.backend import TINY
     from delock.backends.tiny.generalist import GENERALIST
     from delock.run import checkpoint_record
 
     path = Path(checkpoint or GENERALIST)
-    model = TinyVLA.from_pretrained(path)
+    model = TINY.load_base(path)
     suite = TABLETOP.config(image_size=model.cfg.image_size, action_repr=checkpoint_record(path).action_repr)
     policy = model_policy(model, GuidanceConfig(), flow_steps=eval_cfg.flow_steps, noise_seed=eval_cfg.noise_seed,
                           noise_scale=eval_cfg.noise_scale_for(TABLETOP.name))

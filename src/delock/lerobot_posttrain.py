@@ -123,8 +123,9 @@ def _negatives(tasks: list[str], fill: str | None) -> list[str]:
 
 
 def run(cfg: LerobotPosttrainConfig) -> Path:
-    from delock.backends.lerobot.checkpoints import (export_merged, load_config, load_policy, load_processors,
-                                                     resolve_checkpointing, resolve_device, resolve_dtype)
+    from delock.backends.lerobot.checkpoints import (load_config, load_processors, resolve_checkpointing,
+                                                     resolve_device, resolve_dtype)
+    from delock.backends.registry import get_backend
     from delock.backends.lerobot.data import LeRobotBatches, dataset_tasks, open_dataset, open_metadata, suite_meta
     from delock.backends.lerobot.loss import lerobot_loss, trained_state_dict
     from delock.backends.lerobot.features import describe, match_features
@@ -155,7 +156,7 @@ def run(cfg: LerobotPosttrainConfig) -> Path:
     if cfg.memory_check:
         check_fits(estimate, device)
 
-    policy, family = load_policy(cfg.backend, cfg.policy_path, device, config)
+    policy = get_backend(cfg.backend).load_base(cfg.policy_path, device, config=config)
     dataset = open_dataset(cfg.dataset, policy.config.chunk_size, meta.fps)  # the metadata read above
     pre, post = load_processors(policy, cfg.policy_path, meta.stats, cfg.tokenizer, match.rename_map)
     data = LeRobotBatches(dataset, pre, num_workers=cfg.num_workers, fill_task=cfg.train_prompt,
@@ -172,7 +173,6 @@ def run(cfg: LerobotPosttrainConfig) -> Path:
     policy.eval()
     if recipe.adapter == "lora":
         save_tensors(run_dir / "adapters.safetensors", trained_state_dict(policy))
-    export_merged(policy, run_dir / "model", pre, post, cfg.tokenizer)
     meta_out = {"schema": SCHEMA_VERSION, "backend": cfg.backend, "kind": "posttrain", "suite": None,
                 "policy_path": str(cfg.policy_path), "dataset": str(cfg.dataset),
                 "recipe": recipe.name, "trained_prompts": negatives, "negative_prompts": negatives,
@@ -189,6 +189,9 @@ def run(cfg: LerobotPosttrainConfig) -> Path:
         meta_out.update(suite=suite["suite"], task=suite["task"], action_repr=suite["action_repr"])
     if anchor is not None:
         meta_out["vision_drift"] = anchor.stats()["total"]
-    write_record(run_dir, RunRecord.from_json(meta_out))
+    record = RunRecord.from_json(meta_out)
+    get_backend(cfg.backend).export(policy, run_dir / "model", record, preprocessor=pre, postprocessor=post,
+                                    tokenizer=cfg.tokenizer)
+    write_record(run_dir, record)  # last: a run with a record is complete
     print(f"saved {run_dir / 'model'}")
     return run_dir

@@ -17,9 +17,9 @@ from pathlib import Path
 import torch
 
 from delock.backends.tiny import TinyVLA
+from delock.backends.tiny.backend import TINY
 from delock.backends.tiny.generalist import GENERALIST, shipped_generalist
 from delock.batches import DatasetBatches
-from delock.backends.tiny.backend import TINY
 from delock.checkpoint import CheckpointError, save_tensors
 from delock.lora import lora_state_dict, merged_state_dict
 from delock.params import ParamGroups
@@ -66,7 +66,8 @@ class PosttrainConfig:
 
 
 def load_policy(path: str | Path) -> TinyVLA:
-    return TinyVLA.from_pretrained(Path(path))
+    """A tiny-VLA checkpoint (a run's model/, or a model directory) through the tiny backend."""
+    return TINY.load_base(path)
 
 
 def base_metadata(base: Path) -> RunRecord:
@@ -148,7 +149,7 @@ def post_train(recipe: Recipe, base: TinyVLA, datasets: list, train_cfg: TrainCo
     if anchor is not None:
         meta["vision_drift"] = anchor.stats()["total"]
     record = RunRecord.from_json({**meta, "schema": SCHEMA_VERSION, "backend": TINY.name, "kind": "posttrain"})
-    policy.eval().save_pretrained(run_dir / "model", metadata=record.to_json())
+    TINY.export(policy, run_dir / "model", record)
     write_record(run_dir, record)
     plot_loss_curve(run_dir)
     return policy

@@ -35,6 +35,7 @@ from typing import Literal
 import torch
 
 from delock.backends.tiny import TinyVLA, TinyVLAConfig
+from delock.backends.tiny.backend import TINY
 from delock.batches import DatasetBatches
 from delock.run import RunRecord
 from delock.suites.registry import DEFAULT_SUITE, SUITES, get_suite
@@ -203,7 +204,7 @@ def run(cfg: PretrainConfig) -> Path:
     if cfg.init is None:
         model = TinyVLA(model_cfg)
     else:
-        model = TinyVLA.from_pretrained(cfg.init)
+        model = TINY.load_base(cfg.init)
         if model.cfg != model_cfg:
             differ = [f"{f.name}: {getattr(model.cfg, f.name)!r} there, {getattr(model_cfg, f.name)!r} here"
                       for f in dataclasses.fields(model_cfg) if getattr(model.cfg, f.name) != getattr(model_cfg, f.name)]

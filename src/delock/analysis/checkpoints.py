@@ -11,7 +11,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from delock.checkpoint import CheckpointError
-from delock.run import checkpoint_record, has_record, read_record
+from delock.run import checkpoint_record, has_record, load_run
 
 
 @dataclass(frozen=True)
@@ -40,14 +40,18 @@ def default_base() -> Path:
 def load_checkpoint(path: str | Path | None = None, label: str | None = None) -> Checkpoint:
     """A run directory or a model directory (default: the shipped generalist)."""
     from delock.backends.tiny import TinyVLA
+    from delock.backends.tiny.backend import TINY
 
     path = Path(path) if path is not None else default_base()
     if (path / "model" / "config.json").is_file() and has_record(path):
-        record = read_record(path)
-        model = TinyVLA.from_pretrained(path / "model")
-        return Checkpoint(model, label or path.name, path, record.task, record.action_repr, recipe=record.recipe or "")
+        sampler, record = load_run(path)
+        if not isinstance(getattr(sampler, "model", None), TinyVLA):
+            raise ValueError(f"{path} is a {record.backend} run: the analysis tools read the tiny VLA's internals "
+                             "(attention, replay, probes); `delock analyze meter` measures any backend's run")
+        return Checkpoint(sampler.model, label or path.name, path, record.task, record.action_repr,
+                          recipe=record.recipe or "")
     if (path / "config.json").is_file():
-        return Checkpoint(TinyVLA.from_pretrained(path), label or "generalist", path, None,
+        return Checkpoint(TINY.load_base(path), label or "generalist", path, None,
                           checkpoint_record(path).action_repr, recipe="pretrained")
     raise CheckpointError(f"{path} is neither a post-training run (metadata.json + model/) nor a model "
                           f"directory (config.json); a trainer checkpoint must be exported first")

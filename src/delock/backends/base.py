@@ -55,6 +55,12 @@ class Backend(Protocol):
     def param_groups(self, model: Any) -> Any:
         """The model's parts (`params.ParamGroups`): what the anchor and LoRA act on, the table's rows."""
 
+    def load_base(self, path: str | Path, device: str | None = None, **options: Any) -> Any:
+        """A pre-trained model to post-train (the tiny generalist; a LeRobot checkpoint)."""
+
+    def export(self, model: Any, out: Path, record: Any, **options: Any) -> Path:
+        """Write a post-trained model (LoRA merged in) where `load_run` finds it, with its record."""
+
 
 # (observation dict, prompts, decision step) -> (N, horizon, action_dim) numpy chunk: what the
 # evaluator rolls out (`evaluate.roll_out`)

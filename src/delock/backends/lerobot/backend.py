@@ -95,6 +95,21 @@ class LerobotBackend:
 
         return get_family(self.name).groups
 
+    def load_base(self, path: str | Path, device: str | None = None, config: Any = None, **options: Any) -> Any:
+        """The checkpoint's policy on `device`, with `config` in place of its own when given."""
+        from delock.backends.lerobot.checkpoints import load_policy
+
+        self.check_available()
+        return load_policy(self.name, str(path), device, config)[0]
+
+    def export(self, model: Any, out: Path, record: Any, preprocessor: Any = None, postprocessor: Any = None,
+               tokenizer: str | None = None, **options: Any) -> Path:
+        """`out`: LeRobot's checkpoint layout with the LoRA folded in, its processors and tokenizer
+        (the stock `from_pretrained` loads it); the record goes beside it, in the run directory."""
+        from delock.backends.lerobot.checkpoints import export_merged
+
+        return export_merged(model, out, preprocessor, postprocessor, tokenizer)
+
     def load_reference(self, record: Any, device: str | None = None) -> LerobotSampler:
         """The checkpoint the run was post-trained from, as the run's training loaded it."""
         from delock.backends.lerobot.evaluate import load_lerobot_base

@@ -71,5 +71,13 @@ class TinyBackend:
     def load_run(self, run_dir: Path, record: Any = None, device: str | None = None) -> TinySampler:
         return TinySampler(TinyVLA.from_pretrained(model_dir(run_dir)))
 
+    def load_base(self, path: str | Path, device: str | None = None, **options: Any) -> TinyVLA:
+        return TinyVLA.from_pretrained(model_dir(path))
+
+    def export(self, model: TinyVLA, out: Path, record: Any, **options: Any) -> Path:
+        """`out`: a plain checkpoint (config.json, model.safetensors, metadata.json = the record)."""
+        model.eval().save_pretrained(out, metadata=record.to_json())
+        return Path(out)
+
 
 TINY = TinyBackend()
