@@ -110,3 +110,15 @@ def test_libero_chunks_past_the_episode_end_hold_still():
         b = ds.sample_batch(rng, 8, horizon=5, action_repr=repr_)
         assert b["action_is_pad"].any()
         np.testing.assert_allclose(b["actions"][b["action_is_pad"]], np.broadcast_to(hold, (b["action_is_pad"].sum(), 7)))
+
+
+def test_the_asset_cache_is_keyed_by_the_asset_tree_it_points_into(tmp_path, monkeypatch):
+    """The generated mug / microwave XML name the installed tree's meshes by absolute path: a venv
+    rebuilt elsewhere must not reuse a cache that points into the old one (it failed with 'Error
+    opening file …/old-venv/…/porcelain_mug_vis.msh')."""
+    from delock.suites.libero.assets import ASSET_VERSION, cache_dir
+
+    monkeypatch.setenv("DELOCK_LIBERO_ASSETS", str(tmp_path))
+    old, new = cache_dir(tmp_path / "old-venv" / "assets"), cache_dir(tmp_path / "new-venv" / "assets")
+    assert old != new and old.parent == new.parent == tmp_path
+    assert old.name.startswith(f"v{ASSET_VERSION}-") and cache_dir(tmp_path / "old-venv" / "assets") == old

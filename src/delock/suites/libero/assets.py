@@ -16,6 +16,7 @@ must name the installed package's meshes by absolute path. Run it by hand with
 from __future__ import annotations
 
 import argparse
+import hashlib
 import os
 import shutil
 import uuid
@@ -45,10 +46,15 @@ def libero_assets_root() -> Path:
     return Path(roots[0]) / "assets"
 
 
-def cache_dir() -> Path:
+def cache_dir(src: Path | None = None) -> Path:
+    """Where the custom assets for the asset tree `src` (default: the installed one) live. The
+    generated XML names `src`'s meshes by absolute path, so the directory is keyed by `src` too:
+    a venv rebuilt elsewhere gets its own assets instead of files that point into the old one."""
     base = os.environ.get("DELOCK_LIBERO_ASSETS")
     root = Path(base) if base else Path.home() / ".cache" / "delock" / "libero-assets"
-    return root / f"v{ASSET_VERSION}"
+    src = Path(src) if src is not None else libero_assets_root()
+    key = hashlib.sha1(str(src.resolve()).encode()).hexdigest()[:10]
+    return root / f"v{ASSET_VERSION}-{key}"
 
 
 def _absolute_files(tree: ET.ElementTree, folder: Path) -> None:
@@ -103,10 +109,10 @@ def _upper_microwave(src: Path, dst: Path) -> None:
 
 def ensure_assets(force: bool = False, out: Path | None = None) -> Path:
     """Generate the custom assets unless they exist; returns their directory."""
-    target = out or cache_dir()
+    src = libero_assets_root()
+    target = out or cache_dir(src)
     if target.is_dir() and not force:
         return target
-    src = libero_assets_root()
     target.parent.mkdir(parents=True, exist_ok=True)
     tmp = target.parent / f".{target.name}.tmp-{os.getpid()}-{uuid.uuid4().hex[:8]}"
     tmp.mkdir()
