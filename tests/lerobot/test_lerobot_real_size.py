@@ -274,10 +274,17 @@ def test_the_memory_estimate_matches_the_tensors_of_a_tiny_step():
                 real_saved[r] = max(real_saved[r], saved_activation_bytes(policy, family, r, device="cpu"))
     with tiny_lerobot():
         est = estimate(family, tiny_config("pi05"), recipe, micro_batch=2)
-    # within 2%: a few small tensors (caches, masks) are shared or not depending on what ran before
-    assert est.activations_per_sample == pytest.approx((real_saved[4] - real_saved[2]) / 2, rel=2e-2)
-    assert est.activations == pytest.approx(real_saved[2], rel=2e-2)  # fixed + 2 rows, on real tensors
-    assert dataclasses.replace(est, micro_batch=8).activations == pytest.approx(real_saved[8], rel=2e-2)
+    # The estimate is the flash kernel's count: at most 2% under what a real step saves, and at most
+    # 3.5% over it, which is what the math kernel saves (a run of the whole LeRobot suite once
+    # measured the math kernel's 955,496 B per row under `sdpa_kernel(FLASH_ATTENTION)` too, against
+    # the usual 983,656: which kernel SigLIP's attention reaches can depend on what ran before).
+    # A few small tensors (caches, masks) are shared or not depending on what ran before, too.
+    def close(estimated: float, real: float) -> bool:
+        return 0.98 * real <= estimated <= 1.035 * real
+
+    assert close(est.activations_per_sample, (real_saved[4] - real_saved[2]) / 2)
+    assert close(est.activations, real_saved[2])  # fixed + 2 rows, on real tensors
+    assert close(dataclasses.replace(est, micro_batch=8).activations, real_saved[8])
     policy, anchor = prepare(recipe, policy, family.groups)
     weights = sum(t.numel() * t.element_size() for t in [*policy.parameters(), *policy.buffers()])
     assert est.weights == weights
