@@ -49,7 +49,7 @@ test:
 	$(BIN)/python -m pytest -q -n 2
 
 test-lerobot:
-	HF_HUB_OFFLINE=1 $(LEROBOT_VENV)/bin/python -m pytest -q -rs tests/lerobot
+	HF_HUB_OFFLINE=1 $(LEROBOT_VENV)/bin/python -m pytest -q -rs tests/lerobot_backend
 
 OUT ?=
 reproduce-quick:

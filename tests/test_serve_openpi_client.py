@@ -5,20 +5,15 @@ under CI, where a missing venv is a failure rather than a silent skip.
 """
 
 import json
-import os
 import subprocess
-from pathlib import Path
 
 import numpy as np
-import pytest
 import torch
 
 from delock.serve.presets import resize_with_pad
 from test_serve import TRAINED, model, reference, run_dir, start_server  # noqa: F401 (fixtures)
 
 torch.set_num_threads(1)
-REPO = Path(__file__).resolve().parents[1]
-CLIENT_PYTHON = Path(os.environ.get("DELOCK_OPENPI_CLIENT_PYTHON", REPO / ".venv-openpi-client" / "bin" / "python"))
 
 # Run by the openpi-client venv's python: everything here is the stock client's code path.
 DRIVER = r'''
@@ -64,16 +59,6 @@ broker = action_chunk_broker.ActionChunkBroker(policy, action_horizon=5)
 out["broker"] = [list(broker.infer(droid)["actions"].shape) for _ in range(7)]
 print(json.dumps(out))
 '''
-
-
-@pytest.fixture(scope="module")
-def client_python():
-    if not CLIENT_PYTHON.exists():
-        reason = f"no openpi-client venv at {CLIENT_PYTHON}: run `make setup-openpi-client`"
-        if os.environ.get("CI"):
-            pytest.fail(reason)
-        pytest.skip(reason)
-    return CLIENT_PYTHON
 
 
 def test_stock_openpi_client_drives_delock_serve(client_python, run_dir, model, tmp_path):  # noqa: F811

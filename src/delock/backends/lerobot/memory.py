@@ -13,7 +13,7 @@ fp32 vision path saves fp32 activations), so under the trainer's bf16 autocast i
 tensors are the checkpoints' inputs, and backward recomputes one layer at a time: that layer's
 share (the unchecked per-sample activations over the VLM's depth) is added as "recompute".
 Not counted: the CUDA context and allocator fragmentation (a few GiB), the DataLoader's pinned
-buffers. Tested against the same counts on real tensors of a tiny model (tests/lerobot).
+buffers. Tested against the same counts on real tensors of a tiny model (tests/lerobot_backend).
 """
 
 from __future__ import annotations

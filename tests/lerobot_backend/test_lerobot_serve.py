@@ -7,11 +7,9 @@ skip) drives the server, and its chunks equal the in-process sampler's for the s
 
 import asyncio
 import json
-import os
 import queue
 import subprocess
 import threading
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -23,8 +21,6 @@ import torch  # noqa: E402
 from delock.guidance import GuidanceConfig  # noqa: E402
 from delock.serve.presets import BadRequest, to_observation  # noqa: E402
 
-REPO = Path(__file__).resolve().parents[2]
-CLIENT_PYTHON = Path(os.environ.get("DELOCK_OPENPI_CLIENT_PYTHON", REPO / ".venv-openpi-client" / "bin" / "python"))
 TRAINED, NOVEL = "put mug on left plate", "put mug on right plate"
 
 # Run by the openpi-client venv's python: the stock client's code path only.
@@ -97,16 +93,6 @@ def test_bad_requests_to_a_lerobot_run_are_refused_with_the_reason(served):
     bad["observation/images/wrist"] = bad["observation/images/wrist"][:10]
     with pytest.raises(BadRequest, match="observation/images/wrist"):
         served.parse(bad)
-
-
-@pytest.fixture(scope="module")
-def client_python():
-    if not CLIENT_PYTHON.exists():
-        reason = f"no openpi-client venv at {CLIENT_PYTHON}: run `make setup-openpi-client`"
-        if os.environ.get("CI"):
-            pytest.fail(reason)
-        pytest.skip(reason)
-    return CLIENT_PYTHON
 
 
 def test_the_stock_openpi_client_drives_a_served_lerobot_run(served, client_python):

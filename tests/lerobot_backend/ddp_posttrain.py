@@ -1,6 +1,6 @@
-"""`delock lerobot posttrain` on the tiny offline models, for tests/lerobot's data-parallel check:
-`python -m torch.distributed.run --standalone --nproc-per-node N tests/lerobot/ddp_posttrain.py <flags>`
-(or plain `python tests/lerobot/ddp_posttrain.py <flags>` for one process). The tiny builders are
+"""`delock lerobot posttrain` on the tiny offline models, for tests/lerobot_backend's data-parallel check:
+`python -m torch.distributed.run --standalone --nproc-per-node N tests/lerobot_backend/ddp_posttrain.py <flags>`
+(or plain `python tests/lerobot_backend/ddp_posttrain.py <flags>` for one process). The tiny builders are
 patched in every process (`tiny_lerobot`), nothing else differs from the command line."""
 
 import os
