@@ -18,7 +18,9 @@ from pathlib import Path
 import torch
 
 from delock.evaluate import EvalConfig, evaluate_policy
-from delock.posttrain import GENERALIST, base_metadata, load_policy, task_datasets
+from delock.backends.tiny.generalist import GENERALIST
+from delock.posttrain import load_policy, task_datasets
+from delock.run import checkpoint_record
 from delock.backends.tiny.backend import tiny_param_groups
 from delock.recipes import get_recipe, prepare
 from delock.suites.spec import TASKS
@@ -39,7 +41,7 @@ def main() -> None:
     args = ap.parse_args()
     torch.set_num_threads(1)
     base = load_policy(args.base)
-    action_repr = base_metadata(args.base).action_repr
+    action_repr = checkpoint_record(args.base).action_repr
     suite = SuiteConfig(image_size=base.cfg.image_size, action_repr=action_repr)
     recipe = get_recipe(args.recipe)
     total = max(args.checkpoints)

@@ -28,7 +28,8 @@ import torch
 from delock.backends.tiny import TinyVLA
 from delock.evaluate import EvalConfig, model_policy, run_condition
 from delock.guidance import GuidanceConfig
-from delock.posttrain import GENERALIST, base_metadata
+from delock.backends.tiny.generalist import GENERALIST
+from delock.run import checkpoint_record
 from delock.suites.registry import suite_config
 from delock.suites.spec import TASKS
 from delock.suites.tabletop.failures import FAILURE_MODES, GraspWatch
@@ -45,7 +46,7 @@ def main() -> None:
     args = ap.parse_args()
     torch.set_num_threads(1)
     model = TinyVLA.from_pretrained(args.checkpoint)
-    action_repr = base_metadata(args.checkpoint).action_repr
+    action_repr = checkpoint_record(args.checkpoint).action_repr
     cfg = EvalConfig(trials=args.trials, split=args.split, noise_scale=args.noise_scale)
     suite = suite_config("tabletop", image_size=model.cfg.image_size, action_repr=action_repr)
     modes = [m for m in FAILURE_MODES if m != "door"]

@@ -8,14 +8,15 @@ import torch
 
 from delock.backends.tiny import TinyVLA
 from delock.evaluate import EvalConfig, evaluate_all_tasks
-from delock.posttrain import GENERALIST, base_metadata
+from delock.backends.tiny.generalist import GENERALIST
+from delock.run import checkpoint_record
 
 QUALITY = Path(__file__).parent.parent / "docs" / "generalist_quality.json"
 
 
 def test_checkpoint_loads_with_its_provenance():
     model = TinyVLA.from_pretrained(GENERALIST)
-    meta = base_metadata(GENERALIST)
+    meta = checkpoint_record(GENERALIST)
     assert meta.kind == "generalist" and meta.action_repr in ("delta", "absolute") and meta.suite == "tabletop"
     assert meta.get("parameters") == sum(p.numel() for p in model.parameters())
     for key in ("steps", "episodes", "data_seed", "lr", "batch_size"):
@@ -29,7 +30,7 @@ def test_reduced_quality_check_matches_the_recorded_table():
     85% must still reach 7/10, and the evaluator must run on every condition of every task."""
     torch.set_num_threads(1)
     recorded = {(c["task"], c["condition"]): c["rate"] for c in json.loads(QUALITY.read_text())["conditions"]}
-    results = evaluate_all_tasks(TinyVLA.from_pretrained(GENERALIST), base_metadata(GENERALIST).action_repr,
+    results = evaluate_all_tasks(TinyVLA.from_pretrained(GENERALIST), checkpoint_record(GENERALIST).action_repr,
                                  EvalConfig(trials=10, split="test"))
     assert {(r.task, r.condition) for r in results} == set(recorded)
     strong = [r for r in results if recorded[(r.task, r.condition)] >= 0.85]

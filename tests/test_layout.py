@@ -13,10 +13,10 @@ PACKAGE = Path(delock.__file__).parent
 REGISTRIES = {"suites/registry.py", "backends/registry.py"}
 
 
-def _modules() -> dict[str, Path]:
+def _modules(package: Path) -> dict[str, Path]:
     out = {}
-    for path in PACKAGE.rglob("*.py"):
-        parts = ["delock", *path.relative_to(PACKAGE).with_suffix("").parts]
+    for path in package.rglob("*.py"):
+        parts = [package.name, *path.relative_to(package).with_suffix("").parts]
         if parts[-1] == "__init__":
             parts = parts[:-1]
         out[".".join(parts)] = path
@@ -24,19 +24,19 @@ def _modules() -> dict[str, Path]:
 
 
 def _target(name: str, modules: dict[str, Path]) -> str | None:
-    """The delock module an imported name lives in (a submodule, else its closest package)."""
+    """The package module an imported name lives in (a submodule, else its closest package)."""
     while name and name not in modules:
         name = name.rpartition(".")[0]
     return name or None
 
 
-def import_graph() -> dict[str, set[str]]:
-    """module -> the delock modules it imports anywhere in its body (function-level imports too:
+def import_graph(package: Path = PACKAGE) -> dict[str, set[str]]:
+    """module -> the package's modules it imports anywhere in its body (function-level imports too:
     a lazy import that climbs back up is a cycle all the same)."""
-    modules = _modules()
+    modules = _modules(package)
     graph: dict[str, set[str]] = {m: set() for m in modules}
     for mod, path in modules.items():
-        package = mod if path.name == "__init__.py" else mod.rpartition(".")[0]
+        parent = mod if path.name == "__init__.py" else mod.rpartition(".")[0]
         for node in ast.walk(ast.parse(path.read_text(), str(path))):
             names: list[str] = []
             if isinstance(node, ast.Import):
@@ -44,34 +44,44 @@ def import_graph() -> dict[str, set[str]]:
             elif isinstance(node, ast.ImportFrom):
                 base = node.module or ""
                 if node.level:
-                    anchor = package.split(".")[: len(package.split(".")) - node.level + 1]
+                    anchor = parent.split(".")[: len(parent.split(".")) - node.level + 1]
                     base = ".".join(anchor + ([node.module] if node.module else []))
                 names = [f"{base}.{a.name}" for a in node.names] or [base]
             for name in names:
-                if name.split(".")[0] == "delock":
+                if name.split(".")[0] == package.name:
                     target = _target(name, modules)
                     if target and target != mod:
                         graph[mod].add(target)
     return graph
 
 
-def test_the_import_graph_has_no_cycle():
-    graph = import_graph()
-    assert "delock.suites.registry" in graph and graph["delock.cli"]  # the walk found the package
+def find_cycle(graph: dict[str, set[str]]) -> list[str] | None:
     try:
         tuple(graphlib.TopologicalSorter(graph).static_order())
     except graphlib.CycleError as err:
-        raise AssertionError(f"import cycle: {' -> '.join(err.args[1])}") from None
+        return list(err.args[1])
+    return None
 
 
-def test_the_cycle_check_finds_a_cycle():
-    """The check itself can fail: a graph with a lazy import back up is refused."""
-    graph = {"delock.data": {"delock.suites.registry"}, "delock.suites.registry": {"delock.data"}}
-    try:
-        tuple(graphlib.TopologicalSorter(graph).static_order())
-    except graphlib.CycleError:
-        return
-    raise AssertionError("graphlib accepted a cycle")
+def test_the_import_graph_has_no_cycle():
+    graph = import_graph()
+    assert "delock.suites.registry" in graph and graph["delock.cli"]  # the walk found the package
+    cycle = find_cycle(graph)
+    assert cycle is None, f"import cycle: {' -> '.join(cycle or [])}"
+
+
+def test_the_walk_finds_a_cycle_through_a_lazy_relative_import(tmp_path):
+    """The check can fail: a package whose module imports another inside a function, relatively,
+    while that one imports it back at the top, has a cycle."""
+    pkg = tmp_path / "pkg"
+    (pkg / "sub").mkdir(parents=True)
+    (pkg / "__init__.py").write_text("")
+    (pkg / "sub" / "__init__.py").write_text("")
+    (pkg / "data.py").write_text("def f():\n    from .sub import registry\n    return registry\n")
+    (pkg / "sub" / "registry.py").write_text("from pkg.data import f\n")
+    graph = import_graph(pkg)
+    assert graph["pkg.data"] == {"pkg.sub.registry"} and graph["pkg.sub.registry"] == {"pkg.data"}
+    assert set(find_cycle(graph)) == {"pkg.data", "pkg.sub.registry"}
 
 
 def _name_comparisons(tree: ast.AST, names: set[str]) -> list[int]:

@@ -7,7 +7,6 @@ tests take ~1-2 min on 2 CPU cores; the full expert episodes (marked slow) ~1-2 
 import numpy as np
 import pytest
 
-from delock.suites import spec
 from delock.suites.libero import available
 
 pytestmark = pytest.mark.skipif(not available(), reason="LIBERO extra not installed (pip install 'delock[libero]' / make setup-libero)")

@@ -100,8 +100,9 @@ def main(argv: list[str] | None = None) -> None:
     found = _resolve(argv)
     groups = {n.split()[0] for n in COMMANDS if " " in n}
     if found is None and argv[0] in groups:  # `delock analyze` / `delock analyze --help`
-        print(_group_usage(argv[0]), file=sys.stdout if argv[1:2] in (["-h"], ["--help"]) else sys.stderr)
-        if argv[1:2] in (["-h"], ["--help"]):
+        asked = argv[1:2] in (["-h"], ["--help"])
+        print(_group_usage(argv[0]), file=sys.stdout if asked else sys.stderr)
+        if asked:
             return
         raise SystemExit(2)
     if found is None:

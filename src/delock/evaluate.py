@@ -18,11 +18,11 @@ from typing import Any, Literal
 import numpy as np
 import torch
 
-from delock.backends.base import ChunkPolicy, ChunkSampler, chunk_policy
+from delock.backends.base import ChunkPolicy, as_sampler, chunk_policy
 from delock.checkpoint import atomic_write_json
 from delock.guidance import GuidanceConfig
 from delock.policy import FlowVLA
-from delock.run import LoadedRun, RunRecord, read_record
+from delock.run import LoadedRun, RunRecord, as_record, read_record
 from delock.run import load_run as load_any_run
 from delock.suites.registry import DEFAULT_SUITE, get_suite, suite_of
 
@@ -113,15 +113,6 @@ def model_policy(model: FlowVLA, guidance: GuidanceConfig, flow_steps: int = 10,
     return chunk_policy(as_sampler(model), guidance, flow_steps, noise_seed, noise_scale)
 
 
-def as_sampler(policy) -> ChunkSampler:
-    """A backend's sampler as it is; a bare tiny-VLA model wrapped in its `TinySampler`."""
-    if isinstance(policy, ChunkSampler):
-        return policy
-    from delock.backends.tiny.backend import TinySampler
-
-    return TinySampler(policy)
-
-
 @dataclass(frozen=True)
 class Rollout:
     """What each episode of a batched rollout ended with."""
@@ -200,10 +191,11 @@ def load_run(run_dir: str | Path) -> LoadedRun:
     """A run for evaluation: its sampler and record (`run.load_run`); a clear error when the run
     records no task of a suite (a LeRobot run trained on a dataset `delock data export-lerobot`
     did not write)."""
-    if read_record(run_dir).task is None:  # checked before any weights load
+    record = read_record(run_dir)
+    if record.task is None:  # checked before any weights load
         raise ValueError(f"{run_dir}: the run records no embedded-suite task: `delock eval` rolls out runs trained "
                          "on one task of a suite (a LeRobot run: on a `delock data export-lerobot` dataset of one task)")
-    return load_any_run(run_dir)
+    return load_any_run(run_dir, record=record)
 
 
 def evaluate_policy(policy, record: RunRecord | Mapping[str, Any], cfg: EvalConfig, guidance_scale: float = 1.0,
@@ -222,10 +214,6 @@ def evaluate_policy(policy, record: RunRecord | Mapping[str, Any], cfg: EvalConf
     suite = get_suite(record.suite).config(image_size=sampler.image_size, action_repr=record.action_repr)
     chosen = spec.conditions() if conditions is None else [spec.condition(c) for c in conditions]
     return [run_condition(act, spec.id, c, suite, cfg, guidance_scale, keep_trajectories) for c in chosen]
-
-
-def as_record(record: RunRecord | Mapping[str, Any]) -> RunRecord:
-    return record if isinstance(record, RunRecord) else RunRecord.from_json(record)
 
 
 def novel_conditions(task: str) -> list[str]:

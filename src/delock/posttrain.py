@@ -70,11 +70,6 @@ def load_policy(path: str | Path) -> TinyVLA:
     return TINY.load_base(path)
 
 
-def base_metadata(base: Path) -> RunRecord:
-    """The base checkpoint's record (`run.checkpoint_record`)."""
-    return checkpoint_record(base)
-
-
 def task_datasets(recipe: Recipe, task: str, demos: int, seed: int, suite_config) -> list:
     """The post-training data: the trained prompt only, or (reference) every condition of the scene.
     The suite config's type picks the suite's generator (tabletop or LIBERO)."""
@@ -167,7 +162,7 @@ def run(cfg: PosttrainConfig) -> Path:
     if not (Path(cfg.base) / "config.json").exists():
         raise CheckpointError(f"no generalist checkpoint at {cfg.base}")
     base = load_policy(cfg.base)
-    base_record = base_metadata(cfg.base)
+    base_record = checkpoint_record(cfg.base)
     action_repr = base_record.action_repr
     suite_config = suite_config_for(cfg.suite, base, base_record, cfg.base, cfg.sim_workers)
     spec = TASKS[cfg.task]

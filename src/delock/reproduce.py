@@ -26,7 +26,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from delock.checkpoint import atomic_write_bytes, atomic_write_json, read_json
-from delock.run import RunRecord, has_record, read_record, write_record
+from delock.run import RunRecord, checkpoint_record, has_record, read_record, write_record
 from delock.suites.registry import DEFAULT_SUITE, get_suite
 
 ALL_TASKS = ("T1", "T2", "T3", "T4", "T5", "T6", "T7", "T8")
@@ -187,7 +187,7 @@ def train_job(job: Job, cfg: ReproduceConfig, recipe, base) -> tuple[Path, bool,
     training finished it (or resumed from its checkpoint when one was interrupted). Returns the
     directory, whether it was shared, and the anchor λ it trained with."""
     from delock.backends.tiny.generalist import GENERALIST
-    from delock.posttrain import base_metadata, post_train, suite_config_for, task_datasets
+    from delock.posttrain import post_train, suite_config_for, task_datasets
     from delock.suites.spec import TASKS
     from delock.train import TrainConfig
 
@@ -197,7 +197,7 @@ def train_job(job: Job, cfg: ReproduceConfig, recipe, base) -> tuple[Path, bool,
                             warmup_steps=min(100, cfg.steps // 10), anchor_lambda=lam)
     shared = has_record(train_dir)  # post_train writes the record last: the training is complete
     if not shared:
-        base_record = base_metadata(cfg.base)
+        base_record = checkpoint_record(cfg.base)
         # the suite's config from the base (checks the base was pre-trained on this suite)
         suite = suite_config_for(cfg.suite, base, base_record, cfg.base, cfg.sim_workers)
         spec = TASKS[job.task]
@@ -260,7 +260,7 @@ def base_results(cfg: ReproduceConfig) -> dict:
     import torch
 
     from delock.evaluate import EvalConfig, evaluate_all_tasks
-    from delock.posttrain import base_metadata, load_policy
+    from delock.posttrain import load_policy
 
     path = Path(cfg.out) / "jobs" / "generalist.json"
     done = read_json(path)["conditions"] if path.exists() else []
@@ -269,7 +269,7 @@ def base_results(cfg: ReproduceConfig) -> dict:
     if not missing:
         return read_json(path)
     torch.set_num_threads(1)
-    action_repr = base_metadata(cfg.base).action_repr
+    action_repr = checkpoint_record(cfg.base).action_repr
     results = evaluate_all_tasks(load_policy(cfg.base), action_repr, EvalConfig(trials=cfg.trials, split="test"),
                                  tasks=missing, suite=cfg.suite)
     out = {"job": {"recipe": "pretrained", "task": "all", "seed": 0},

@@ -114,6 +114,11 @@ class RunRecord:
         return dataclasses.replace(self, **typed, extra=extra)
 
 
+def as_record(record: RunRecord | Mapping[str, Any]) -> RunRecord:
+    """A record as it is; a metadata.json object read as one (schema 0 when it names none)."""
+    return record if isinstance(record, RunRecord) else RunRecord.from_json(record)
+
+
 _ORDER = ("schema", "backend", "suite", "kind", "task", "recipe", "trained_prompt", "negative_prompts", "action_repr",
           "guidance_scale", "base")
 _FIELDS = frozenset(_ORDER)
@@ -151,19 +156,17 @@ class LoadedRun(NamedTuple):
     record: RunRecord
 
 
-def load_run(path: str | Path, device: str | None = None) -> LoadedRun:
+def load_run(path: str | Path, device: str | None = None, record: RunRecord | None = None) -> LoadedRun:
     """Any run (or checkpoint directory with a record) through its backend: the one loader of
     `delock eval`, `delock serve` and the analysis tools. A directory without a record is a bare
-    tiny checkpoint (config.json), read with the record's defaults."""
+    tiny checkpoint (config.json), read with the record's defaults. `record`: the run's, when the
+    caller has read it already."""
     from delock.backends.registry import get_backend
 
     path = Path(path)
-    if has_record(path):
-        record = read_record(path)
-    elif has_record(path / "model"):
-        record = read_record(path / "model")
-    else:
-        record = RunRecord(kind="generalist")
+    if record is None:
+        found = next((p for p in (path, path / "model") if has_record(p)), None)
+        record = read_record(found) if found is not None else RunRecord(kind="generalist")
     backend = get_backend(record.backend)
     backend.check_available()
     return LoadedRun(backend.load_run(path, record, device), record)

@@ -17,6 +17,7 @@ from typing import Any
 from delock.evaluate import EvalConfig, evaluate_policy, novel_conditions
 from delock.merge import interpolate_state_dicts
 from delock.recipes import Recipe
+from delock.run import as_record
 
 
 @dataclass(frozen=True)
@@ -51,8 +52,6 @@ def success_rate(results) -> float:
 
 def guidance_sweep(policy, record, scales: Sequence[float], trials: int) -> dict[float, float]:
     """Validation success on the novel prompts for each w (w only acts when τ⁺ ≠ τ⁻)."""
-    from delock.evaluate import as_record
-
     record = as_record(record)
     names = novel_conditions(record.task)
     if not names:

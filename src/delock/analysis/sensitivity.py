@@ -35,23 +35,30 @@ class Sensitivity:
         return asdict(self)
 
 
-def prompt_shift(sampler, frames: dict, trained: str, novel: str, scale: float = 1.0, noise_seed: int = 0) -> float:
-    """Mean distance between the actions sampled under `novel` (CPG at `scale`) and under `trained`."""
+def chunks(sampler, frames: dict, prompt: str, trained: str, scale: float = 1.0, noise_seed: int = 0) -> np.ndarray:
+    """The actions sampled for every frame under `prompt` (CPG at `scale` against `trained`; the
+    trained prompt itself is plain sampling), from the noise of (noise_seed, step 0)."""
     n = len(frames["state"])
     act = chunk_policy(sampler, GuidanceConfig(scale=scale, negative_prompts=(trained,)), noise_seed=noise_seed)
-    a_trained = np.asarray(act(frames, [trained] * n, 0), dtype=np.float64)
-    a_novel = np.asarray(act(frames, [novel] * n, 0), dtype=np.float64)
-    return float(np.linalg.norm(a_novel - a_trained, axis=-1).mean())
+    return np.asarray(act(frames, [prompt] * n, 0), dtype=np.float64)
+
+
+def prompt_shift(novel_chunks: np.ndarray, trained_chunks: np.ndarray) -> float:
+    """Mean distance between the actions under the new prompt and under the trained one."""
+    return float(np.linalg.norm(novel_chunks - trained_chunks, axis=-1).mean())
 
 
 def prompt_sensitivity(run, reference, frames: dict, trained: str, novels: Sequence[str], scale: float = 1.0,
                        noise_seed: int = 0, floor: float = 1e-6) -> list[Sensitivity]:
-    """Per new prompt: the run's shift, its base's (plain sampling: the base was not post-trained), the ratio."""
+    """Per new prompt: the run's shift, its base's (plain sampling: the base was not post-trained), the ratio.
+    Each model's trained-prompt chunks are sampled once and shared by every new prompt."""
+    if trained in novels:
+        raise ValueError(f"the new prompt {trained!r} is the trained one: nothing to measure")
+    base_run = chunks(run, frames, trained, trained, noise_seed=noise_seed)
+    base_ref = chunks(reference, frames, trained, trained, noise_seed=noise_seed)
     out = []
     for novel in novels:
-        if novel == trained:
-            raise ValueError(f"the new prompt {novel!r} is the trained one: nothing to measure")
-        mine = prompt_shift(run, frames, trained, novel, scale, noise_seed)
-        ref = prompt_shift(reference, frames, trained, novel, 1.0, noise_seed)
+        mine = prompt_shift(chunks(run, frames, novel, trained, scale, noise_seed), base_run)
+        ref = prompt_shift(chunks(reference, frames, novel, trained, 1.0, noise_seed), base_ref)
         out.append(Sensitivity(novel, mine, ref, mine / ref if ref > floor else math.nan, len(frames["state"])))
     return out

@@ -62,6 +62,15 @@ class Backend(Protocol):
         """Write a post-trained model (LoRA merged in) where `load_run` finds it, with its record."""
 
 
+def as_sampler(policy: Any) -> ChunkSampler:
+    """A backend's sampler as it is; a bare tiny-VLA model (a FlowVLA) wrapped in its `TinySampler`."""
+    if isinstance(policy, ChunkSampler):
+        return policy
+    from delock.backends.tiny.backend import TinySampler
+
+    return TinySampler(policy)
+
+
 # (observation dict, prompts, decision step) -> (N, horizon, action_dim) numpy chunk: what the
 # evaluator rolls out (`evaluate.roll_out`)
 ChunkPolicy = Callable[[dict, Sequence[str], int], np.ndarray]

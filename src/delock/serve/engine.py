@@ -32,9 +32,9 @@ import numpy as np
 import torch
 
 from delock import __version__
-from delock.backends.base import ChunkSampler
+from delock.backends.base import as_sampler
 from delock.guidance import GuidanceConfig
-from delock.run import LoadedRun, RunRecord, load_run
+from delock.run import LoadedRun, RunRecord, as_record, load_run
 from delock.serve.presets import DROID, LIBERO, BadRequest, PresetArrays, choose, tabletop, to_observation
 
 PRESETS = ("auto", "droid", "libero", "tabletop")
@@ -75,15 +75,8 @@ class ServedPolicy:
             raise ValueError(f"unknown preset {preset!r}; choose from {PRESETS}")
         if flow_steps < 1 or max_batch < 1:
             raise ValueError("flow_steps and max_batch must be >= 1")
-        # a backend's sampler, or a bare tiny-VLA model (wrapped in its sampler)
-        if not isinstance(model, ChunkSampler):
-            from delock.backends.tiny.backend import TinySampler
-
-            model = TinySampler(model)
-        self.sampler = model
-        record = metadata if isinstance(metadata, RunRecord) else RunRecord.from_json(
-            {"kind": "posttrain" if metadata.get("task") else "generalist", **metadata})
-        self.record = record
+        self.sampler = as_sampler(model)  # a backend's sampler, or a bare tiny-VLA model
+        self.record = record = as_record(metadata)
         negatives = tuple(negative_prompts) or record.negative_prompts
         scale = float(record.get("guidance_scale", 1.0)) if guidance_scale is None else float(guidance_scale)
         self.guidance = GuidanceConfig(scale=scale, negative_prompts=negatives, interval=tuple(interval),

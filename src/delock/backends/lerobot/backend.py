@@ -15,11 +15,10 @@ import numpy as np
 from torch import Tensor
 
 from delock.backends.base import chunk_policy
+from delock.backends.lerobot.families import FAMILIES
 from delock.guidance import GuidanceConfig
 from delock.policy import Observation
 
-# the three families' registry names (`families.FAMILIES`, which needs torch only, names the same)
-NAMES = ("lerobot-pi05", "lerobot-pi0", "lerobot-smolvla")
 
 
 class LerobotSampler:
@@ -91,9 +90,7 @@ class LerobotBackend:
         require_lerobot()
 
     def param_groups(self, policy: Any = None) -> Any:
-        from delock.backends.lerobot.families import get_family
-
-        return get_family(self.name).groups
+        return FAMILIES[self.name].groups
 
     def load_base(self, path: str | Path, device: str | None = None, config: Any = None, **options: Any) -> Any:
         """The checkpoint's policy on `device`, with `config` in place of its own when given."""
@@ -130,4 +127,5 @@ class LerobotBackend:
         return LerobotSampler(load_lerobot_run(run_dir, record, device))
 
 
-LEROBOT_BACKENDS = tuple(LerobotBackend(n) for n in NAMES)
+# one backend per family (families.py needs torch, not LeRobot)
+LEROBOT_BACKENDS = tuple(LerobotBackend(name) for name in FAMILIES)
