@@ -32,6 +32,8 @@ def train_batch_from_numpy(batch: Mapping[str, Any]) -> TrainBatch:
         actions=torch.from_numpy(np.asarray(batch["actions"], dtype=np.float32)),
         grounding=None if batch.get("grounding") is None
         else torch.from_numpy(np.asarray(batch["grounding"], dtype=np.float32)),
+        objects=None if batch.get("objects") is None
+        else {c: torch.from_numpy(np.asarray(o, dtype=np.float32)) for c, o in batch["objects"].items()},
     )
 
 
@@ -67,6 +69,7 @@ def shard_batch(batch: TrainBatch | Mapping[str, Any], rank: int, world: int) ->
         prompts=batch.prompts[part],
         actions=batch.actions[part],
         grounding=None if batch.grounding is None else batch.grounding[part],
+        objects=None if batch.objects is None else {c: o[part] for c, o in batch.objects.items()},
     )
 
 
@@ -116,4 +119,6 @@ def _concat(parts: list[Mapping[str, Any]]) -> dict[str, Any]:
         "prompts": [q for p in parts for q in p["prompts"]],
         # grounding labels only when every part has them (a mix with unlabelled data trains without)
         "grounding": np.concatenate([p["grounding"] for p in parts]) if all("grounding" in p for p in parts) else None,
+        "objects": {c: np.concatenate([p["objects"][c] for p in parts]) for c in parts[0]["objects"]}
+        if all("objects" in p for p in parts) else None,
     }

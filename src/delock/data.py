@@ -14,6 +14,11 @@ On disk a dataset is a directory:
                       grounding            float32 (F, 4)       optional: where the goal is now, the
                                                                thing to grasp and where it goes (x, y
                                                                each; privileged, for a grounding loss)
+                      objects_<camera>      float32 (F, M, 3)    optional: each object's place in that
+                                                               camera's image (row, col as fractions)
+                                                               and its kind's index in the manifest's
+                                                               meta["object_kinds"]; NaN: none there
+                                                               (privileged, for the encoder's kind loss)
 
 Frame t holds the observation before action t; both action columns describe the same command
 (absolute = ee + delta * max_step), so a model can be trained on either. Episodes are kept only
@@ -62,10 +67,16 @@ class DemoDataset:
     episodes: list[dict]
     meta: dict = field(default_factory=dict)
     grounding: np.ndarray | None = None
+    objects: dict[str, np.ndarray] | None = None
 
     def __post_init__(self) -> None:
         f = len(self.state)
-        for name, a in [*self.images.items(), *self.image_masks.items(),
+        if self.objects is not None:
+            if set(self.objects) != set(self.images):
+                raise ValueError(f"objects are given for cameras {sorted(self.objects)}, the images are {sorted(self.images)}")
+            if "object_kinds" not in self.meta:
+                raise ValueError("object labels need meta['object_kinds'] (the kinds their indices name)")
+        for name, a in [*self.images.items(), *self.image_masks.items(), *(self.objects or {}).items(),
                         ("actions_delta", self.actions_delta), ("actions_absolute", self.actions_absolute),
                         ("episode_index", self.episode_index), ("frame_index", self.frame_index),
                         *([("grounding", self.grounding)] if self.grounding is not None else [])]:
@@ -101,6 +112,7 @@ class DemoDataset:
         arrays = [*self.images.values(), *self.image_masks.values(), self.state, self.actions_delta,
                   self.actions_absolute, self.episode_index, self.frame_index]
         arrays += [self.grounding] if self.grounding is not None else []
+        arrays += list((self.objects or {}).values())
         return int(sum(a.nbytes for a in arrays))
 
     def actions(self, action_repr: str = "delta") -> np.ndarray:
@@ -152,6 +164,8 @@ class DemoDataset:
             hold[:, list(self.absolute_delta_dims)] = 0.0
         chunk[pad] = np.broadcast_to(hold[:, None, :], chunk.shape)[pad]
         extra = {} if self.grounding is None else {"grounding": self.grounding[f]}
+        if self.objects is not None:
+            extra["objects"] = {c: o[f] for c, o in self.objects.items()}
         return extra | {
             "images": {c: im[f] for c, im in self.images.items()},
             "image_masks": {c: m[f] for c, m in self.image_masks.items()},
@@ -181,6 +195,7 @@ class DemoDataset:
                 "episode_index": self.episode_index, "frame_index": self.frame_index}
         if self.grounding is not None:
             out["grounding"] = self.grounding
+        out |= {f"objects_{c}": a for c, a in (self.objects or {}).items()}
         return out
 
     def save(self, path: str | Path, overwrite: bool = False, compress: bool = True) -> Path:
@@ -256,6 +271,7 @@ class DemoDataset:
                 actions_absolute=arrays["actions_absolute"], episode_index=arrays["episode_index"],
                 frame_index=arrays["frame_index"], episodes=manifest["episodes"], meta=manifest.get("meta", {}),
                 grounding=arrays.get("grounding"),
+                objects={c: arrays[f"objects_{c}"] for c in cams} if f"objects_{cams[0]}" in arrays else None,
             )
         except KeyError as e:
             raise ValueError(f"dataset {path}: missing {e}") from None

@@ -82,12 +82,16 @@ class TrainBatch:
     actions: float tensor (B, horizon, action_dim) in the model's normalized action space.
     grounding: optional float tensor (B, G): where the prompt's goal is in the scene (tabletop:
     the thing to grasp and where it goes, x, y each), the label of a grounding co-training loss.
+    objects: optional, per camera a float tensor (B, M, 3): each object's place in that image (row,
+    col as fractions of its side) and its kind's index, NaN where none: the label of the encoder's
+    kind co-training loss.
     """
 
     obs: Observation
     prompts: tuple[str, ...]
     actions: Tensor
     grounding: Tensor | None = None
+    objects: Mapping[str, Tensor] | None = None
 
 
 @runtime_checkable

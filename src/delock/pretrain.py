@@ -67,6 +67,9 @@ class PretrainConfig:
     image_size: int = 64           # camera images, square (the suite's renderer)
     sim_workers: int = 2           # simulator processes (LIBERO only)
     grounding_weight: float = 5.0  # grounding loss weight where labelled (0: none; model card "Binding the concept words")
+    # the encoder's kind loss weight where the demos label objects (0: none, no kind head; model card
+    # "What the encoder hands on"): each image token must say which kinds stand in its cell
+    kind_weight: float = 0.0
     first_frame_share: float = 0.25  # batch share at episodes' first frames (model card "Binding the concept words")
     grip_frame_share: float = 0.0    # share at the frames just before the expert closes or opens the gripper
     instructions_per_scene: int | None = None  # tabletop: each scene under this many instructions (None: 2; LIBERO 1)
@@ -98,6 +101,8 @@ class PretrainConfig:
             raise ValueError(f"batch_size {self.batch_size} does not split over {self.processes} processes")
         if self.grounding_weight < 0:
             raise ValueError(f"grounding_weight must be >= 0, got {self.grounding_weight}")
+        if self.kind_weight < 0:
+            raise ValueError(f"kind_weight must be >= 0, got {self.kind_weight}")
         if not 0.0 <= self.first_frame_share <= 1.0:
             raise ValueError(f"first_frame_share must be in [0, 1], got {self.first_frame_share}")
         if not 0.0 <= self.grip_frame_share <= 1.0 - self.first_frame_share:
@@ -145,17 +150,38 @@ def vocabulary(prompts) -> tuple[str, ...]:
     return tuple(sorted(words))
 
 
+def co_trained_loss(weights: dict[str, float]):
+    """loss_fn for the trainer: flow loss + Σ weight · loss of each co-training head named
+    ("grounding": the prefix's localisation head; "kinds": the encoder's kind head)."""
+    if not weights or any(not w > 0 for w in weights.values()):
+        raise ValueError(f"co-training weights must be > 0, got {weights}")
+    heads = tuple(weights)
+
+    def loss_fn(model, batch, generator):
+        losses = {k: v.mean() for k, v in model(batch, generator, heads=heads).items()}
+        total = losses["flow"] + sum(w * losses[k] for k, w in weights.items())
+        return total, {f"{k}_loss": v.item() for k, v in losses.items()}
+
+    return loss_fn
+
+
 def grounded_flow_loss(weight: float):
     """loss_fn for the trainer: flow loss + weight · grounding loss (the prefix's localisation head)."""
     if not weight > 0:
         raise ValueError(f"grounding weight must be > 0, got {weight}")
+    return co_trained_loss({"grounding": weight})
 
-    def loss_fn(model, batch, generator):
-        flow, ground = model(batch, generator, with_grounding=True)
-        flow, ground = flow.mean(), ground.mean()
-        return flow + weight * ground, {"flow_loss": flow.item(), "grounding_loss": ground.item()}
 
-    return loss_fn
+def with_kind_head(model: TinyVLA, cfg: TinyVLAConfig) -> TinyVLA:
+    """`model`'s weights in a model of `cfg`, which differs from its config in `object_kinds` only:
+    the kind head starts fresh (or is dropped)."""
+    if dataclasses.replace(model.cfg, object_kinds=cfg.object_kinds) != cfg:
+        raise ValueError("with_kind_head: the configs differ in more than object_kinds")
+    fresh = TinyVLA(cfg)
+    own = {k: v for k, v in model.state_dict().items() if not k.startswith("vision.kind_head.")}
+    head = {k: v for k, v in fresh.state_dict().items() if k.startswith("vision.kind_head.")}
+    fresh.load_state_dict(own | head)
+    return fresh
 
 
 def machine() -> str:
@@ -197,14 +223,20 @@ def run(cfg: PretrainConfig) -> Path:
     grounded = cfg.grounding_weight > 0 and data.grounding is not None
     if cfg.grounding_weight > 0 and not grounded:
         print(f"  the {cfg.suite} demos carry no grounding labels: training on the flow loss alone")
+    kinds = cfg.kind_weight > 0 and data.objects is not None
+    if cfg.kind_weight > 0 and not kinds:
+        raise ValueError(f"--kind-weight {cfg.kind_weight}: the {cfg.suite} demos carry no object labels")
     sizes = {k: v for k, v in (("stem_channels", cfg.stem_channels), ("token_merge", cfg.token_merge),
                                ("expert_width", cfg.expert_width)) if v is not None}
     model_cfg = TinyVLAConfig.preset(cfg.size, words=words, **data_shapes(data), **sizes,
-                                     grounding_dim=data.grounding.shape[1] if grounded else 0)
+                                     grounding_dim=data.grounding.shape[1] if grounded else 0,
+                                     object_kinds=len(data.meta["object_kinds"]) if kinds else 0)
     if cfg.init is None:
         model = TinyVLA(model_cfg)
     else:
         model = TINY.load_base(cfg.init)
+        if model.cfg != model_cfg and dataclasses.replace(model.cfg, object_kinds=model_cfg.object_kinds) == model_cfg:
+            model = with_kind_head(model, model_cfg)  # a checkpoint without the kind head gets a fresh one
         if model.cfg != model_cfg:
             differ = [f"{f.name}: {getattr(model.cfg, f.name)!r} there, {getattr(model_cfg, f.name)!r} here"
                       for f in dataclasses.fields(model_cfg) if getattr(model.cfg, f.name) != getattr(model_cfg, f.name)]
@@ -213,7 +245,9 @@ def run(cfg: PretrainConfig) -> Path:
     train_cfg = TrainConfig(steps=cfg.steps, batch_size=cfg.batch_size, lr=cfg.lr, warmup_steps=cfg.warmup_steps,
                             seed=cfg.seed, log_every=50, checkpoint_every=1000, schedule="cosine")
     out = Path(cfg.out)
-    loss = {"loss_fn": grounded_flow_loss(cfg.grounding_weight)} if grounded else {}
+    weights = {"grounding": cfg.grounding_weight} if grounded else {}
+    weights |= {"kinds": cfg.kind_weight} if kinds else {}
+    loss = {"loss_fn": co_trained_loss(weights)} if weights else {}
     batches = DatasetBatches([data], action_repr=cfg.action_repr, horizon=model_cfg.horizon,
                              first_frame_share=cfg.first_frame_share, grip_frame_share=cfg.grip_frame_share)
     train(model, batches, train_cfg, out, **loss)

@@ -36,6 +36,9 @@ class TinyVLAConfig:
     # Grounding head on the prefix (pi0.5-style localisation co-training): predicts, from the prompt
     # tokens, where the goal's things are (0 = no head). Trained in pre-training only.
     grounding_dim: int = 0
+    # Kind head on the encoder's tokens (pi0.5's detection co-training, in miniature): which object
+    # kinds stand in each token's image cell, `object_kinds` classes (0 = no head). Pre-training only.
+    object_kinds: int = 0
 
     def __post_init__(self) -> None:
         if not self.cameras:
@@ -52,6 +55,8 @@ class TinyVLAConfig:
                 raise ValueError(f"{name}={getattr(self, name)} must be divisible by heads={self.heads}")
         if self.grounding_dim < 0:
             raise ValueError(f"grounding_dim must be >= 0, got {self.grounding_dim}")
+        if self.object_kinds < 0:
+            raise ValueError(f"object_kinds must be >= 0, got {self.object_kinds}")
         for name in ("state_dim", "action_dim", "horizon", "max_prompt_len", "mlp_ratio", "prefix_depth", "expert_depth"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")

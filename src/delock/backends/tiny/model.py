@@ -10,7 +10,11 @@
 With `grounding_dim > 0` the prefix also has a grounding head (`prefix.grounding_head`): from the
 prompt tokens' outputs it predicts where the prompt's goal is in the scene. Pre-training adds its
 regression loss to the flow loss (as pi0.5 co-trains its VLM on localisation), so that the prompt
-tokens must find the object the words name; the head plays no part in acting.
+tokens must find the object the words name; the head plays no part in acting. With
+`object_kinds > 0` the encoder has a kind head (`vision.kind_head`): from each image token the
+prefix gets, which kinds of object stand in that token's cell; its loss (`kind_loss`) keeps the
+objects' shapes in the tokens, which the flow loss alone lets the encoder drop (model card,
+"What the encoder hands on"). It plays no part in acting either.
 
 The prefix's keys/values for every expert layer are computed once per chunk (`build_prefix()`) and
 reused at every Euler step (`velocity()`), as OpenPI's KV cache does.
@@ -20,7 +24,7 @@ from __future__ import annotations
 
 import math
 import shutil
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -145,6 +149,8 @@ class VisionEncoder(nn.Module):
         self.grid, self.merge_factor = cfg.vision_grid, cfg.token_merge
         if cfg.token_merge > 1:
             self.merge = nn.Linear(cfg.token_merge ** 2 * cfg.width, cfg.width)
+        if cfg.object_kinds:
+            self.kind_head = nn.Linear(cfg.width, cfg.object_kinds)  # on the handed-on tokens; not in forward
 
     def forward(self, images: Tensor) -> Tensor:
         """(N, 3, H, W) float in [-1, 1] -> (N, (vision_grid / token_merge)², width)."""
@@ -171,6 +177,24 @@ class Prefix:
     tokens: Tensor                       # (B, L, width)
     kv: tuple[tuple[Tensor, Tensor], ...]  # per expert block: cached cross-attention keys/values
     bias: Tensor                         # (B, 1, 1, L) the key mask as an additive attention bias
+
+
+def kind_targets(points: Tensor, grid: int, kinds: int) -> Tensor:
+    """Which kinds stand in each cell of a grid × grid image: (B, M, 3) object points (row, col as
+    fractions of the image side, kind index; NaN rows: no object) -> (B, grid², kinds) of 0/1."""
+    batch = points.shape[0]
+    seen = ~torch.isnan(points).any(-1)
+    safe = points.nan_to_num(0.0)
+    row = (safe[..., 0] * grid).floor().long().clamp(0, grid - 1)
+    col = (safe[..., 1] * grid).floor().long().clamp(0, grid - 1)
+    kind = safe[..., 2].long()
+    if bool(((kind < 0) | (kind >= kinds))[seen].any()):
+        raise ValueError(f"object kind indices must lie in [0, {kinds}), the kind head's classes")
+    out = torch.zeros(batch, grid * grid * kinds, dtype=torch.float32, device=points.device)
+    index = (row * grid + col) * kinds + kind
+    # amax: an unseen row adds a 0 (at index 0), which never clears a seen object's 1
+    out.scatter_reduce_(1, torch.where(seen, index, 0), seen.float(), reduce="amax")
+    return out.view(batch, grid * grid, kinds)
 
 
 def time_periods(dim: int) -> Tensor:
@@ -352,18 +376,57 @@ class TinyVLA(nn.Module):
                                 ) -> tuple[Tensor, Tensor]:
         """Per-sample flow loss and grounding regression loss (mean squared error over the labelled
         coordinates), one prefix pass."""
-        if not self.cfg.grounding_dim:
-            raise ValueError("this model has no grounding head (grounding_dim = 0)")
-        if batch.grounding is None:
-            raise ValueError("the batch has no grounding labels (data generated without them?)")
-        if batch.grounding.shape != (batch.actions.shape[0], self.cfg.grounding_dim):
-            raise ValueError(f"grounding labels of shape {tuple(batch.grounding.shape)}, the head predicts "
-                             f"({batch.actions.shape[0]}, {self.cfg.grounding_dim})")
-        flow, _, _, (tokens, mask) = self._flow_pass(batch, generator)
-        where = batch.grounding.to(flow.device, torch.float32)
-        known = ~torch.isnan(where)  # NaN: no label at this frame (e.g. the object is in the gripper)
-        err = (self.ground(tokens, mask) - where.nan_to_num()).pow(2) * known
-        return flow, err.sum(1) / known.sum(1).clamp_min(1)
+        losses = self.co_training_losses(batch, generator, ("grounding",))
+        return losses["flow"], losses["grounding"]
+
+    def co_training_losses(self, batch: TrainBatch, generator: torch.Generator | None = None,
+                           heads: Sequence[str] = ()) -> dict[str, Tensor]:
+        """Per-sample losses of one forward: "flow", and those of the co-training `heads` named
+        ("grounding": the prefix's localisation regression; "kinds": the encoder's kind head)."""
+        unknown = set(heads) - {"grounding", "kinds"}
+        if unknown:
+            raise ValueError(f"unknown co-training heads {sorted(unknown)}; this model has 'grounding' and 'kinds'")
+        rows = batch.actions.shape[0]
+        if "grounding" in heads:
+            if not self.cfg.grounding_dim:
+                raise ValueError("this model has no grounding head (grounding_dim = 0)")
+            if batch.grounding is None:
+                raise ValueError("the batch has no grounding labels (data generated without them?)")
+            if batch.grounding.shape != (rows, self.cfg.grounding_dim):
+                raise ValueError(f"grounding labels of shape {tuple(batch.grounding.shape)}, the head predicts "
+                                 f"({rows}, {self.cfg.grounding_dim})")
+        if "kinds" in heads:
+            if not self.cfg.object_kinds:
+                raise ValueError("this model has no kind head (object_kinds = 0)")
+            if batch.objects is None:
+                raise ValueError("the batch has no object labels (data generated without them?)")
+            missing = [c for c in self.cfg.cameras if c not in batch.objects]
+            if missing:
+                raise ValueError(f"the batch has no object labels for cameras {missing}")
+        flow, _, _, (tokens, mask), features = self._flow_pass(batch, generator)
+        out = {"flow": flow}
+        if "grounding" in heads:
+            where = batch.grounding.to(flow.device, torch.float32)
+            known = ~torch.isnan(where)  # NaN: no label at this frame (e.g. the object is in the gripper)
+            err = (self.ground(tokens, mask) - where.nan_to_num()).pow(2) * known
+            out["grounding"] = err.sum(1) / known.sum(1).clamp_min(1)
+        if "kinds" in heads:
+            out["kinds"] = self.kind_loss(features, batch.objects)
+        return out
+
+    def kind_loss(self, features: ImageFeatures, objects: Mapping[str, Tensor]) -> Tensor:
+        """Per-sample binary cross-entropy of the kind head on every handed-on image token against
+        which kinds stand in its cell (`kind_targets`): summed over kinds, mean over tokens and
+        cameras (every camera's image, given to the policy or not: each is a real rendering)."""
+        if not self.cfg.object_kinds:
+            raise ValueError("this model has no kind head (object_kinds = 0)")
+        batch, g, k = features.tokens.shape[0], self.cfg.grid, self.cfg.object_kinds
+        cams = self.cfg.cameras
+        logits = self.vision.kind_head(features.tokens).view(batch, len(cams), g * g, k)
+        device = features.tokens.device
+        targets = torch.stack([kind_targets(objects[c].to(device, torch.float32), g, k) for c in cams], dim=1)
+        bce = F.binary_cross_entropy_with_logits(logits, targets, reduction="none")
+        return bce.sum(-1).mean(dim=(1, 2))
 
     def flow_loss_and_hidden(self, batch: TrainBatch, generator: torch.Generator | None = None,
                              hidden_layer: int | None = None) -> tuple[Tensor, Tensor | None, Tensor]:
@@ -372,7 +435,8 @@ class TinyVLA(nn.Module):
         return self._flow_pass(batch, generator, hidden_layer)[:3]
 
     def _flow_pass(self, batch: TrainBatch, generator: torch.Generator | None, hidden_layer: int | None = None):
-        """One training forward: (per-sample flow loss, hidden image tokens, image mask, (prefix tokens, mask))."""
+        """One training forward: (per-sample flow loss, hidden image tokens, image mask, (prefix tokens, mask),
+        image features)."""
         actions = batch.actions.to(self.expert.pos.device, torch.float32)
         features = self.encode_images(batch.obs)
         tokens, mask, hidden = self.prefix_tokens(features, batch.prompts, batch.obs.state, return_layer=hidden_layer)
@@ -381,7 +445,7 @@ class TinyVLA(nn.Module):
         t = sample_flow_time(actions.shape[0], generator=generator, device=actions.device)
         x_t, target = flow_matching_pair(actions, noise, t)
         loss = (self.velocity(prefix, x_t, t) - target).pow(2).mean(dim=(1, 2))
-        return loss, hidden, features.mask, (tokens, mask)
+        return loss, hidden, features.mask, (tokens, mask), features
 
     def vision_parameters(self) -> list[str]:
         return [n for n, _ in self.named_parameters() if n.startswith("vision.")]
@@ -394,9 +458,12 @@ class TinyVLA(nn.Module):
                 "prefix.state_proj.*")
 
     def forward(self, batch: TrainBatch, generator: torch.Generator | None = None,
-                with_grounding: bool = False) -> Tensor | tuple[Tensor, Tensor]:
-        """Per-sample flow loss (with_grounding: and grounding loss): the trainer calls the module,
-        so DDP wrappers see a forward."""
+                with_grounding: bool = False, heads: Sequence[str] = ()
+                ) -> Tensor | tuple[Tensor, Tensor] | dict[str, Tensor]:
+        """Per-sample flow loss (with_grounding: and grounding loss; heads: every loss by name,
+        `co_training_losses`): the trainer calls the module, so DDP wrappers see a forward."""
+        if heads:
+            return self.co_training_losses(batch, generator, heads)
         if with_grounding:
             return self.flow_and_grounding_loss(batch, generator)
         return self.flow_loss(batch, generator)

@@ -12,10 +12,11 @@ import numpy as np
 from delock.data import DemoDataset, episode_seeds
 from delock.suites import spec
 from delock.suites.tabletop.config import SuiteConfig
-from delock.suites.tabletop.env import ACTION_DIM, SOURCES, STATE_DIM, VARIANT_STRIDE, TabletopEnv
+from delock.suites.tabletop.env import ACTION_DIM, MAX_OBJECTS, SOURCES, STATE_DIM, VARIANT_STRIDE, TabletopEnv
 from delock.suites.tabletop.expert import SLIP_PHASES, commands_to_actions, expert_commands, slip_grip
+from delock.suites.tabletop.world import KIND_CLASSES
 
-_FRAME_KEYS = ("state", "actions_delta", "actions_absolute")  # (F, 3) each; plus grounding (F, 4)
+_FRAME_KEYS = ("state", "actions_delta", "actions_absolute")  # (F, 3) each; plus grounding (F, 4) and objects
 
 
 class _Columns:
@@ -72,6 +73,7 @@ def _rollout_batch(env: TabletopEnv, seeds: np.ndarray, condition, rng: np.rando
         scratch |= {f"image_masks_{c}": np.empty((horizon, n), bool) for c in obs["image_masks"]}
         scratch |= {k: np.empty((horizon, n, 3), np.float32) for k in _FRAME_KEYS}
         scratch["grounding"] = np.empty((horizon, n, 4), np.float32)
+        scratch |= {f"objects_{c}": np.empty((horizon, n, MAX_OBJECTS, 3), np.float32) for c in obs["images"]}
     phase, reach, budget = _slip_plan(env, seeds)
     slipped = np.zeros(n, dtype=bool)
     t = 0
@@ -86,6 +88,8 @@ def _rollout_batch(env: TabletopEnv, seeds: np.ndarray, condition, rng: np.rando
         for k, v in zip(_FRAME_KEYS, (obs["state"], delta, absolute)):
             scratch[k][t, live] = v[live]
         scratch["grounding"][t, live] = env.goal_points()[live]
+        for c, points in env.object_points().items():
+            scratch[f"objects_{c}"][t, live] = points[live]
         # The recorded actions are the expert's; a slip changes only the executed gripper.
         action = delta if env.config.action_repr == "delta" else absolute
         if budget.any():  # episodes armed with a slip not yet spent (none without recovery demos)
@@ -156,6 +160,7 @@ def generate_demos(source: str, episodes: int, seed: int = 0, config: SuiteConfi
         episode_index=np.repeat(np.arange(len(metas), dtype=np.int32), lengths),
         frame_index=np.concatenate([np.arange(k, dtype=np.int32) for k in lengths]),
         episodes=metas, grounding=cols["grounding"],
-        meta={"suite": "tabletop", "source": source, "seed": int(seed), "condition": cond,
+        objects={c: cols[f"objects_{c}"] for c in spec.CAMERAS},
+        meta={"suite": "tabletop", "object_kinds": list(KIND_CLASSES), "source": source, "seed": int(seed), "condition": cond,
               "expert_failures": failed, "config": asdict(config), "state_dim": STATE_DIM, "action_dim": ACTION_DIM},
     )

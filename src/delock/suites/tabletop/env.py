@@ -30,8 +30,8 @@ from delock.suites.tabletop.probes import condition_scene
 from delock.suites.tabletop.render import Camera, wrist_half
 from delock.suites.tabletop.scene import GOAL_KINDS, Scene
 from delock.suites.tabletop.sprites import OBJECT_ID, door_bin
-from delock.suites.tabletop.world import (ALL_KINDS, BODIES, EE_BOUND, FIXTURES, HANDLE_TOL, SHADOW_OFFSET, STACK_OFFSET,
-                                           STACK_TOL)
+from delock.suites.tabletop.world import (ALL_KINDS, BODIES, EE_BOUND, FIXTURES, HANDLE_TOL, KIND_CLASSES, SHADOW_OFFSET,
+                                           STACK_OFFSET, STACK_TOL)
 
 ACTION_DIM = 3
 STATE_DIM = 3
@@ -92,6 +92,7 @@ class TabletopEnv:
         self.obj_radius = np.zeros((n, MAX_OBJECTS))
         self.obj_block = np.zeros((n, MAX_OBJECTS), dtype=bool)
         self.obj_sprite = np.zeros((n, MAX_OBJECTS), dtype=np.int64)
+        self.obj_kind = np.full((n, MAX_OBJECTS), -1, dtype=np.int64)  # index into KIND_CLASSES
         self.obj_below = np.full((n, MAX_OBJECTS), -1)
         self.fix_present = np.zeros((n, MAX_FIXTURES), dtype=bool)
         self.fix_pos = np.zeros((n, MAX_FIXTURES, 2))
@@ -174,6 +175,7 @@ class TabletopEnv:
             self.obj_radius[i, k] = ALL_KINDS[o.kind].radius
             self.obj_block[i, k] = o.kind == "block"
             self.obj_sprite[i, k] = OBJECT_ID[(o.kind, o.colour)]
+            self.obj_kind[i, k] = KIND_CLASSES.index(o.kind)
         for k, f in enumerate(sc.fixtures):
             self.fix_present[i, k] = True
             self.fix_pos[i, k] = f.pos
@@ -222,6 +224,23 @@ class TabletopEnv:
         held = np.where(kind == OPEN, self.held_door == tgt, self.held_obj == obj)
         subject = np.where(held[:, None], np.nan, subject)
         return np.concatenate([subject, dest], axis=1).astype(np.float32)
+
+    def object_points(self) -> dict[str, np.ndarray]:
+        """Where each object is in each camera's current image, and what kind it is: per camera
+        (n, MAX_OBJECTS, 3) float32 of (row, col) as fractions of the image side and the kind's
+        index in KIND_CLASSES; NaN where there is no object or it lies outside the image.
+
+        Privileged labels for the encoder's co-training (which kind stands in which image cell:
+        `TinyVLA.kind_loss`), never a policy input. Valid for the last observation returned.
+        """
+        out = {}
+        for name, cam in self.cameras.items():
+            rc = (self.project(name, self.obj_pos) + 0.5) / cam.size
+            seen = self.obj_present & np.all((rc >= 0) & (rc < 1), axis=-1)
+            points = np.concatenate([rc, self.obj_kind[..., None]], axis=-1).astype(np.float32)
+            points[~seen] = np.nan
+            out[name] = points
+        return out
 
     def _angle_at(self, rows: np.ndarray, k: np.ndarray, point: np.ndarray) -> np.ndarray:
         """Door angle that puts door k's knob on the ray from its hinge through `point`."""

@@ -47,6 +47,8 @@ KINDS: dict[str, Kind] = {
 # the pre-training distribution, which samples from KINDS, is unchanged.
 PROBE_KINDS: dict[str, Kind] = {k.name: k for k in (Kind("book", 0.16, False), Kind("grapes", 0.15, False))}
 ALL_KINDS: dict[str, Kind] = {**KINDS, **PROBE_KINDS}
+# Class indices of the kinds in the encoder's co-training labels (`TabletopEnv.object_points`).
+KIND_CLASSES: tuple[str, ...] = tuple(ALL_KINDS)
 FOODS: tuple[str, ...] = ("bread", "apple", "carrot", "banana")
 ICONS: tuple[str, ...] = FOODS  # door labels are drawn with the food shapes
 

@@ -1,0 +1,172 @@
+"""The encoder's kind co-training: object labels from the env, their grid targets, the head's loss,
+the labels through the dataset format, `delock pretrain --kind-weight`."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from delock.backends.tiny import TinyVLA, TinyVLAConfig
+from delock.backends.tiny.model import kind_targets
+from delock.data import DemoDataset
+from delock.policy import Observation, TrainBatch
+from delock.suites.tabletop.env import MAX_OBJECTS, TabletopEnv
+from delock.suites.tabletop.scene import Fixture, Goal, Obj, Scene
+from delock.suites.tabletop.world import KIND_CLASSES
+
+NAN = float("nan")
+WORDS = ("put", "mug", "cup", "on", "plate")
+
+
+def test_kind_targets_mark_each_kind_in_the_cell_of_its_centre():
+    points = torch.tensor([[[0.10, 0.10, 1.0],    # row 0, col 0, kind 1
+                            [0.10, 0.40, 1.0],    # the same cell (grid 2): still one 1
+                            [0.90, 0.60, 0.0],    # row 1, col 1, kind 0: index 0 of that cell
+                            [NAN, NAN, NAN],
+                            [0.99, 0.01, 2.0]]])  # row 1, col 0
+    t = kind_targets(points, grid=2, kinds=3)
+    expected = torch.zeros(1, 4, 3)
+    expected[0, 0, 1] = expected[0, 3, 0] = expected[0, 2, 2] = 1.0
+    torch.testing.assert_close(t, expected)
+    # an absent object writes nothing, even where a seen one has index 0 (cell 0, kind 0)
+    first = torch.tensor([[[0.1, 0.1, 0.0], [NAN, NAN, NAN]]])
+    assert kind_targets(first, 2, 3)[0, 0, 0] == 1.0 and kind_targets(first, 2, 3).sum() == 1.0
+    with pytest.raises(ValueError, match="kind indices"):
+        kind_targets(torch.tensor([[[0.5, 0.5, 3.0]]]), 2, 3)
+
+
+def _scene(objects, ee=(0.0, -0.5)):
+    return Scene(tuple(objects), (Fixture("plate", (0.6, 0.6), "plate"),), (), (), ee, "put mug on plate",
+                 Goal("place", 0, 0), ("third_person", "wrist"), "test")
+
+
+def test_object_points_land_on_the_objects_pixels_in_both_cameras():
+    scenes = [_scene([Obj("mug", "red", (-0.7, 0.7), "a"), Obj("carrot", None, (0.4, -0.4), "b")], ee=(0.7, -0.8)),
+              _scene([Obj("ball", "blue", (0.05, -0.45), "a")], ee=(0.0, -0.5))]
+    env = TabletopEnv("pretrain", 2)
+    obs = env.reset_to(scenes)
+    points = env.object_points()
+    assert set(points) == set(obs["images"])
+    for cam, p in points.items():
+        assert p.shape == (2, MAX_OBJECTS, 3) and p.dtype == np.float32
+        assert np.isnan(p[1, 1:]).all() and np.isnan(p[0, 2:]).all()  # no object there
+        table = obs["images"][cam][1, 0, 0] if cam == "third_person" else None
+        for i in range(2):
+            for q in p[i][~np.isnan(p[i, :, 0])]:
+                pixel = obs["images"][cam][i, int(q[0] * 64), int(q[1] * 64)]
+                if table is not None:
+                    assert np.abs(pixel.astype(int) - table).sum() > 30, (cam, i, q)
+    tp = points["third_person"]
+    assert [KIND_CLASSES[int(k)] for k in tp[0, :2, 2]] == ["mug", "carrot"]
+    np.testing.assert_allclose(tp[0, 0, :2], [(1 - 0.7) / 2, (1 - 0.7) / 2], atol=1 / 64)  # row from +y down
+    # the wrist camera sees the ball under the end-effector, not the far-away mug
+    wrist = points["wrist"]
+    assert not np.isnan(wrist[1, 0, 0]) and np.isnan(wrist[0, 0, 0])
+
+
+def _labelled_batch(cfg: TinyVLAConfig, kinds_at: dict[str, list[tuple[float, float, int]]], rows: int = 2):
+    g = torch.Generator().manual_seed(0)
+    s = cfg.image_size
+    images = {c: torch.randint(0, 256, (rows, s, s, 3), generator=g, dtype=torch.uint8) for c in cfg.cameras}
+    objects = {}
+    for c in cfg.cameras:
+        o = torch.full((rows, 3, 3), NAN)
+        for k, q in enumerate(kinds_at.get(c, [])):
+            o[:, k] = torch.tensor(q, dtype=torch.float32)
+        objects[c] = o
+    return TrainBatch(Observation(images, torch.randn(rows, cfg.state_dim, generator=g)), ("put mug on plate",) * rows,
+                      torch.randn(rows, cfg.horizon, cfg.action_dim, generator=g), objects=objects)
+
+
+def test_kind_loss_is_the_heads_cross_entropy_and_trains_the_encoder_only():
+    torch.manual_seed(0)
+    cfg = TinyVLAConfig.preset("debug", words=WORDS, object_kinds=3, grounding_dim=0)
+    m = TinyVLA(cfg)
+    batch = _labelled_batch(cfg, {"third_person": [(0.1, 0.1, 1)], "wrist": [(0.8, 0.8, 2), (0.8, 0.2, 0)]})
+    out = m(batch, torch.Generator().manual_seed(0), heads=("kinds",))
+    assert set(out) == {"flow", "kinds"} and out["kinds"].shape == (2,)
+    torch.testing.assert_close(out["flow"], m(batch, torch.Generator().manual_seed(0)))  # the same flow loss
+    feats = m.encode_images(batch.obs)
+    logits = m.vision.kind_head(feats.tokens).view(2, 2, cfg.grid ** 2, 3)
+    targets = torch.stack([kind_targets(batch.objects[c], cfg.grid, 3) for c in cfg.cameras], 1)
+    manual = torch.nn.functional.binary_cross_entropy_with_logits(logits, targets, reduction="none").sum(-1).mean((1, 2))
+    torch.testing.assert_close(out["kinds"], manual)
+    assert targets[:, 0].sum() == 2 and targets[:, 1].sum() == 4  # one kind in camera 0, two in camera 1, 2 rows
+    out["kinds"].sum().backward()
+    assert m.vision.stem[0].weight.grad.abs().sum() > 0 and m.vision.kind_head.weight.grad.abs().sum() > 0
+    assert m.prefix.blocks[0].attn.q_proj.weight.grad is None and m.expert.action_out.weight.grad is None
+    # a few steps on the head's loss alone lower it: the encoder can be taught where which kind is
+    opt = torch.optim.Adam(m.parameters(), 1e-2)
+    first = None
+    for _ in range(30):
+        opt.zero_grad()
+        loss = m(batch, heads=("kinds",))["kinds"].mean()
+        first = loss.item() if first is None else first
+        loss.backward()
+        opt.step()
+    assert loss.item() < 0.3 * first
+
+
+def test_kind_loss_bad_input_is_a_clear_error():
+    plain = TinyVLA(TinyVLAConfig.preset("debug", words=WORDS))
+    cfg = TinyVLAConfig.preset("debug", words=WORDS, object_kinds=3)
+    batch = _labelled_batch(cfg, {"third_person": [(0.1, 0.1, 1)]})
+    with pytest.raises(ValueError, match="no kind head"):
+        plain(batch, heads=("kinds",))
+    m = TinyVLA(cfg)
+    with pytest.raises(ValueError, match="no object labels \\(data"):
+        m(TrainBatch(batch.obs, batch.prompts, batch.actions), heads=("kinds",))
+    with pytest.raises(ValueError, match="cameras \\['wrist'\\]"):
+        m(TrainBatch(batch.obs, batch.prompts, batch.actions, objects={"third_person": batch.objects["third_person"]}),
+          heads=("kinds",))
+    with pytest.raises(ValueError, match="unknown co-training heads"):
+        m(batch, heads=("depth",))
+    with pytest.raises(ValueError, match="kind indices"):
+        bad = dict(batch.objects, wrist=torch.tensor([[[0.5, 0.5, 7.0]]] * 2))
+        m(TrainBatch(batch.obs, batch.prompts, batch.actions, objects=bad), heads=("kinds",))
+    with pytest.raises(ValueError, match="object_kinds"):
+        TinyVLAConfig.preset("debug", object_kinds=-1)
+
+
+def test_tabletop_demos_carry_object_labels_through_save_and_load(tmp_path):
+    from delock.suites.tabletop.demos import generate_demos
+
+    data = generate_demos("pretrain", 6, seed=3)
+    assert data.meta["object_kinds"] == list(KIND_CLASSES)
+    assert set(data.objects) == set(data.images)
+    for cam, o in data.objects.items():
+        assert o.shape == (data.num_frames, MAX_OBJECTS, 3)
+        assert (~np.isnan(o[:, 0, 0])).mean() > 0.5  # the first object is mostly in view
+    back = DemoDataset.load(data.save(tmp_path / "d"))
+    for cam in data.objects:
+        np.testing.assert_array_equal(back.objects[cam], data.objects[cam])
+    batch = back.sample_batch(np.random.default_rng(0), 5)
+    assert batch["objects"]["wrist"].shape == (5, MAX_OBJECTS, 3)
+    kwargs = dict(images=data.images, image_masks=data.image_masks, state=data.state, actions_delta=data.actions_delta,
+                  actions_absolute=data.actions_absolute, episode_index=data.episode_index,
+                  frame_index=data.frame_index, episodes=data.episodes)
+    with pytest.raises(ValueError, match="object_kinds"):
+        DemoDataset(**kwargs, objects=data.objects, meta={})
+    with pytest.raises(ValueError, match="objects are given for cameras"):
+        DemoDataset(**kwargs, objects={"wrist": data.objects["wrist"]}, meta=data.meta)
+
+
+def test_pretrain_kind_weight_builds_the_head_and_continues_a_checkpoint_without_one(tmp_path):
+    from delock.cli import main
+    from delock.pretrain import PretrainConfig
+
+    common = ["pretrain", "--episodes", "4", "--batch-size", "4", "--warmup-steps", "1", "--size", "debug"]
+    main([*common, "--steps", "2", "--out", str(tmp_path / "plain")])
+    assert TinyVLA.from_pretrained(tmp_path / "plain" / "model").cfg.object_kinds == 0
+    main([*common, "--steps", "3", "--kind-weight", "1", "--init", str(tmp_path / "plain" / "model"),
+          "--out", str(tmp_path / "k")])
+    before = TinyVLA.from_pretrained(tmp_path / "plain" / "model")
+    model = TinyVLA.from_pretrained(tmp_path / "k" / "model")
+    assert model.cfg.object_kinds == len(KIND_CLASSES) and hasattr(model.vision, "kind_head")
+    assert not torch.equal(model.vision.stem[0].weight, before.vision.stem[0].weight)  # it trained from there
+    rows = [json.loads(line) for line in (tmp_path / "k" / "metrics.jsonl").read_text().splitlines()]
+    assert rows and all(r["kinds_loss"] > 0 and r["grounding_loss"] >= 0 for r in rows)
+    assert json.loads((tmp_path / "k" / "model" / "metadata.json").read_text())["pretrain"]["kind_weight"] == 1.0
+    with pytest.raises(ValueError, match="kind_weight"):
+        PretrainConfig(kind_weight=-1.0)
