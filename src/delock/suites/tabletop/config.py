@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Literal
+
+from delock.suites.tabletop.setup import Setup
 
 ACTION_REPRS: tuple[str, ...] = ("delta", "absolute")
 GRIP_TIMINGS: tuple[str, ...] = ("arrive", "settle")
@@ -41,6 +43,8 @@ class SuiteConfig:
         composition (`generalize.HELD_OUT`), so `delock generalize` tests them unseen.
     pretrain_mix: how the broad scenes are drawn, a name of `pretrain.BROAD_MIXES` ("base": as
         every generalist up to v6 saw them).
+    setup: the deployment's appearance and embodiment (`setup.Setup`; a dict as `asdict` wrote
+        it is read back); the default is the identity.
     """
 
     image_size: int = 64
@@ -56,8 +60,13 @@ class SuiteConfig:
     pretrain_contrast: float = 0.0
     pretrain_hold_out: bool = False
     pretrain_mix: str = "base"
+    setup: Setup = field(default_factory=Setup)
 
     def __post_init__(self) -> None:
+        if isinstance(self.setup, dict):
+            object.__setattr__(self, "setup", Setup.from_dict(self.setup))
+        if not isinstance(self.setup, Setup):
+            raise ValueError(f"setup must be a Setup, got {type(self.setup).__name__}")
         if not isinstance(self.image_size, int) or not 16 <= self.image_size <= 256:
             raise ValueError(f"image_size must be an int in [16, 256], got {self.image_size!r}")
         if self.action_repr not in ACTION_REPRS:

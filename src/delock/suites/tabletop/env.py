@@ -268,10 +268,11 @@ class TabletopEnv:
         a = self._validate(actions)
         live = ~self._done
         ms = self.config.max_step
+        setup = self.config.setup  # actions are in the robot's frame (the identity by default)
         if self.config.action_repr == "delta":
-            d = a[:, :2] * ms
+            d = setup.motion_to_table(a[:, :2] * ms)
         else:
-            d = np.clip(a[:, :2] - self.ee, -ms, ms)
+            d = np.clip(setup.to_table(a[:, :2]) - self.ee, -ms, ms)
         self.ee = np.where(live[:, None], np.clip(self.ee + d, -EE_BOUND, EE_BOUND), self.ee)
 
         rows = np.flatnonzero(live & (self.held_door >= 0))
@@ -382,7 +383,8 @@ class TabletopEnv:
     def state(self) -> np.ndarray:
         holding = (self.held_obj >= 0) | (self.held_door >= 0)
         aperture = np.where(self.grip_closed, np.where(holding, 0.0, -1.0), 1.0)
-        return np.concatenate([self.ee, aperture[:, None]], axis=1).astype(np.float32)
+        ee = self.config.setup.to_robot(self.ee)  # the policy reads its own frame
+        return np.concatenate([ee, aperture[:, None]], axis=1).astype(np.float32)
 
     def _layers(self) -> list[tuple[np.ndarray, np.ndarray]]:
         atlas = self.cameras["third_person"].atlas  # sprite ids are the same at every scale
@@ -413,7 +415,7 @@ class TabletopEnv:
         images = {}
         for name, cam in self.cameras.items():
             cam.set_view(self.ee)
-            images[name] = cam.render(layers, rows)
+            images[name] = self.config.setup.appearance(cam.render(layers, rows))
         return {
             "images": images,
             "image_masks": {c: m.copy() for c, m in self.image_masks.items()},

@@ -17,6 +17,7 @@ from delock.suites import spec
 from delock.suites.tabletop.config import SuiteConfig
 from delock.suites.tabletop.env import SOURCES, TabletopEnv
 from delock.suites.tabletop.expert import expert_actions
+from delock.suites.tabletop.setup import get_setup
 
 _CAPTION = 12  # caption strip height in (upscaled) pixels
 
@@ -39,14 +40,21 @@ class ShowConfig:
     """nearest-neighbour upscaling of the 64 px images"""
     no_gif: bool = False
     image_size: int = 64
+    setup: str = "default"
+    """a set-up of `setup.SETUPS` (the light the cameras see, the robot's frame the expert commands in)"""
 
     def __post_init__(self) -> None:
+        get_setup(self.setup)  # raises on an unknown name
         if self.task not in (*SOURCES, "all"):
             raise ValueError(f"unknown task {self.task!r}; expected one of {[*SOURCES, 'all']}")
         if not 1 <= self.seeds <= 16:
             raise ValueError("seeds must be in [1, 16]")
         if not 1 <= self.scale <= 8:
             raise ValueError("scale must be in [1, 8]")
+
+    @property
+    def suite_config(self) -> SuiteConfig:
+        return SuiteConfig(image_size=self.image_size, setup=get_setup(self.setup))
 
 
 def _panel(obs: dict, i: int, scale: int) -> np.ndarray:
@@ -74,9 +82,10 @@ def _captioned(img: np.ndarray, text: str):
 def first_frames(cfg: ShowConfig) -> "Image.Image":  # noqa: F821
     from PIL import Image
 
-    env = TabletopEnv(cfg.task, cfg.seeds, SuiteConfig(image_size=cfg.image_size))
+    env = TabletopEnv(cfg.task, cfg.seeds, cfg.suite_config)
     obs = env.reset(range(cfg.seed, cfg.seed + cfg.seeds), cfg.condition)
-    rows = [_captioned(_panel(obs, i, cfg.scale), f"seed {cfg.seed + i}: {p}") for i, p in enumerate(env.prompts)]
+    where = "" if cfg.setup == "default" else f" [{cfg.setup}]"
+    rows = [_captioned(_panel(obs, i, cfg.scale), f"seed {cfg.seed + i}: {p}{where}") for i, p in enumerate(env.prompts)]
     out = Image.new("RGB", (rows[0].width, sum(r.height for r in rows) + 4 * (len(rows) - 1)), (255, 255, 255))
     y = 0
     for r in rows:
@@ -91,7 +100,7 @@ def overview(cfg: ShowConfig, per_row: int = 2) -> "Image.Image":  # noqa: F821
 
     tiles = []
     for tid in spec.TASKS:
-        env = TabletopEnv(tid, 1, SuiteConfig(image_size=cfg.image_size))
+        env = TabletopEnv(tid, 1, cfg.suite_config)
         obs = env.reset([cfg.seed])
         tiles.append(_captioned(_panel(obs, 0, cfg.scale), f"{tid}: {env.prompts[0]}"))
     w, h, gap = tiles[0].width, tiles[0].height, 8
@@ -103,7 +112,7 @@ def overview(cfg: ShowConfig, per_row: int = 2) -> "Image.Image":  # noqa: F821
 
 
 def rollout_frames(cfg: ShowConfig) -> list:
-    env = TabletopEnv(cfg.task, 1, SuiteConfig(image_size=cfg.image_size))
+    env = TabletopEnv(cfg.task, 1, cfg.suite_config)
     obs = env.reset([cfg.seed], cfg.condition)
     rng = np.random.default_rng(cfg.seed)
     frames = [_captioned(_panel(obs, 0, cfg.scale), env.prompts[0])]

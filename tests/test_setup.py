@@ -1,0 +1,124 @@
+"""Set-ups of the tabletop suite: validation, the robot-frame maps' closed forms, what the env and
+the expert do under them, the identity changing nothing, and the set-up travelling with the data."""
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+
+from delock.suites import TASKS
+from delock.suites.tabletop import SuiteConfig, TabletopEnv, expert_actions
+from delock.suites.tabletop.demos import generate_demos
+from delock.suites.tabletop.setup import DEFAULT, DEPLOYMENT, SETUPS, Setup, get_setup
+
+EMBODIED = Setup("turned", rotation_deg=30.0, scale=1.2, offset=(0.1, -0.2))
+
+
+@pytest.mark.parametrize("bad,match", [
+    (dict(light=0.1), "light"), (dict(tint=(1.0, 1.0)), "tint"), (dict(tint=(1.0, 3.0, 1.0)), "tint"),
+    (dict(haze=-1.0), "haze"), (dict(rotation_deg=120.0), "rotation_deg"), (dict(scale=0.1), "scale"),
+    (dict(offset=(0.9, 0.0)), "offset"), (dict(name=""), "name"),
+])
+def test_a_bad_setup_is_refused(bad, match):
+    with pytest.raises(ValueError, match=match):
+        Setup(**bad)
+
+
+def test_setups_round_trip_through_asdict_and_the_suite_config():
+    raw = dataclasses.asdict(SuiteConfig(setup=DEPLOYMENT))
+    assert raw["setup"]["name"] == "deployment"
+    assert SuiteConfig(**raw).setup == DEPLOYMENT  # a dict as asdict wrote it is read back
+    assert Setup.from_dict(dataclasses.asdict(EMBODIED)) == EMBODIED
+    with pytest.raises(ValueError, match="unknown set-up fields"):
+        Setup.from_dict({"name": "x", "zoom": 2.0})
+    with pytest.raises(ValueError, match="setup must be a Setup"):
+        SuiteConfig(setup="deployment")
+    assert get_setup("deployment") is DEPLOYMENT and set(SETUPS) == {"default", "deployment"}
+    with pytest.raises(KeyError, match="unknown set-up 'lab'"):
+        get_setup("lab")
+    assert SuiteConfig().setup == DEFAULT and not DEFAULT.changes_appearance and not DEFAULT.changes_embodiment
+
+
+def test_the_robot_frame_maps_are_the_declared_rotation_scale_and_offset():
+    a = math.radians(30.0)
+    rot = np.array([[math.cos(a), -math.sin(a)], [math.sin(a), math.cos(a)]])
+    p = np.array([[0.3, -0.4], [0.0, 0.0], [-0.7, 0.2]])
+    np.testing.assert_allclose(EMBODIED.to_table(p), (1.2 * p) @ rot.T + [0.1, -0.2])
+    np.testing.assert_allclose(EMBODIED.to_robot(EMBODIED.to_table(p)), p, atol=1e-12)
+    np.testing.assert_allclose(EMBODIED.motion_to_table(p), (1.2 * p) @ rot.T)
+    np.testing.assert_allclose(EMBODIED.motion_to_robot(EMBODIED.motion_to_table(p)), p, atol=1e-12)
+    assert DEFAULT.to_table(p) is p and DEFAULT.to_robot(p) is p  # the identity touches nothing
+
+
+def test_appearance_is_gain_tint_and_haze_on_every_pixel():
+    frames = np.array([[[0, 100, 250], [40, 80, 120]]], dtype=np.uint8)
+    s = Setup("lit", light=0.8, tint=(1.0, 0.5, 1.25), haze=10.0)
+    expected = np.clip(np.rint(frames * 0.8 * np.array([1.0, 0.5, 1.25]) + 10.0), 0, 255).astype(np.uint8)
+    np.testing.assert_array_equal(s.appearance(frames), expected)
+    assert s.appearance(frames)[0, 0, 2] == 255  # clipped
+    assert DEFAULT.appearance(frames) is frames
+
+
+def test_the_env_under_a_setup_reads_and_executes_in_the_robots_frame():
+    env = TabletopEnv("T2", 4, SuiteConfig(action_repr="absolute", setup=EMBODIED))
+    plain = TabletopEnv("T2", 4, SuiteConfig(action_repr="absolute"))
+    obs, ref = env.reset(range(4)), plain.reset(range(4))
+    np.testing.assert_array_equal(obs["images"]["third_person"], ref["images"]["third_person"])  # cameras unchanged
+    np.testing.assert_allclose(obs["state"][:, :2], EMBODIED.to_robot(env.ee), atol=1e-6)
+    target = EMBODIED.to_robot(env.ee + np.array([0.05, -0.03]))  # a waypoint within one step, in robot frame
+    before = env.ee.copy()
+    env.step(np.concatenate([target, -np.ones((4, 1))], axis=1))
+    np.testing.assert_allclose(env.ee, before + [0.05, -0.03], atol=1e-9)
+    delta = TabletopEnv("T2", 4, SuiteConfig(action_repr="delta", setup=EMBODIED))
+    delta.reset(range(4))
+    before = delta.ee.copy()
+    delta.step(np.tile([0.5, 0.25, -1.0], (4, 1)))
+    np.testing.assert_allclose(delta.ee, before + EMBODIED.motion_to_table(np.array([0.5, 0.25]) * 0.1), atol=1e-9)
+
+
+def test_the_env_under_the_deployment_setup_sees_its_light():
+    env, plain = TabletopEnv("T6", 3, SuiteConfig(setup=DEPLOYMENT)), TabletopEnv("T6", 3)
+    obs, ref = env.reset(range(3)), plain.reset(range(3))
+    for cam in ref["images"]:
+        np.testing.assert_array_equal(obs["images"][cam], DEPLOYMENT.appearance(ref["images"][cam]))
+    step = np.tile([0.5, 0.0, -1.0], (3, 1))  # the same command goes another way under the turned frame
+    env.step(step)
+    plain.step(step)
+    assert not np.allclose(env.ee, plain.ee)
+
+
+@pytest.mark.parametrize("task", ["T2", "T6", "T7"])
+@pytest.mark.parametrize("setup", [EMBODIED, DEPLOYMENT], ids=["embodied", "deployment"])
+def test_the_expert_succeeds_under_a_setup(task, setup):
+    for repr_ in ("absolute", "delta"):
+        env = TabletopEnv(task, 100, SuiteConfig(action_repr=repr_, setup=setup))
+        env.reset(range(100), TASKS[task].conditions()[0])
+        rng = np.random.default_rng(0)
+        while not env.done.all():
+            _, _, _, _, info = env.step(expert_actions(env, rng))
+        assert info["is_success"].mean() >= 0.95, (task, setup.name, repr_)
+
+
+def test_demos_record_the_setup_and_their_actions_in_the_robots_frame():
+    data = generate_demos("T2", 4, seed=1, config=SuiteConfig(action_repr="absolute", setup=EMBODIED))
+    assert data.meta["config"]["setup"] == dataclasses.asdict(EMBODIED)
+    plain = generate_demos("T2", 4, seed=1, config=SuiteConfig(action_repr="absolute"))
+    # the same scenes: the first frame's state is the same end-effector, seen from the robot
+    starts = data.episode_start
+    np.testing.assert_allclose(data.state[starts, :2], EMBODIED.to_robot(plain.state[starts, :2]), atol=1e-6)
+
+
+def test_suite_show_draws_a_setup(tmp_path):
+    from PIL import Image
+
+    from delock.cli import main
+    from delock.suites.tabletop.show import ShowConfig
+
+    for name in ("default", "deployment"):
+        main(["suite", "show", "T6", "--setup", name, "--seeds", "1", "--scale", "1", "--no-gif",
+              "--out", str(tmp_path / f"{name}.png")])
+    default, deployed = (np.asarray(Image.open(tmp_path / f"{n}.png").convert("RGB")) for n in ("default", "deployment"))
+    assert default.shape == deployed.shape and not np.array_equal(default, deployed)
+    with pytest.raises(KeyError, match="unknown set-up"):
+        ShowConfig(task="T6", setup="lab")
