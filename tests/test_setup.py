@@ -2,6 +2,7 @@
 the expert do under them, the identity changing nothing, and the set-up travelling with the data."""
 
 import dataclasses
+import json
 import math
 
 import numpy as np
@@ -122,3 +123,60 @@ def test_suite_show_draws_a_setup(tmp_path):
     assert default.shape == deployed.shape and not np.array_equal(default, deployed)
     with pytest.raises(KeyError, match="unknown set-up"):
         ShowConfig(task="T6", setup="lab")
+
+
+@pytest.fixture(scope="module")
+def debug_generalist(tmp_path_factory):
+    import torch
+
+    from delock.backends.tiny import TinyVLA, TinyVLAConfig
+    from delock.pretrain import vocabulary
+
+    torch.manual_seed(0)
+    path = tmp_path_factory.mktemp("gen") / "generalist"
+    TinyVLA(TinyVLAConfig.preset("debug", words=vocabulary([]))).save_pretrained(
+        path, metadata={"kind": "generalist", "action_repr": "absolute"})
+    return path
+
+
+def test_a_run_post_trained_in_a_setup_records_it_and_is_evaluated_there(debug_generalist, tmp_path):
+    from delock.cli import main
+    from delock.evaluate import EvalRunConfig
+    from delock.evaluate import run as evaluate
+    from delock.run import read_record
+
+    run = tmp_path / "run"
+    main(["posttrain", "--task", "T2", "--recipe", "sft", "--base", str(debug_generalist), "--demos", "2",
+          "--steps", "2", "--setup", "deployment", "--out", str(run)])
+    record = read_record(run)
+    assert Setup.from_dict(record.setup) == DEPLOYMENT
+    assert read_record(run / "model").setup == record.setup  # the exported checkpoint says so too
+    report = evaluate(EvalRunConfig(run=run, trials=1, split="validation"))
+    assert report["setup"] == record.setup
+    assert evaluate(EvalRunConfig(run=run, trials=1, split="validation", setup="default"))["setup"] is None
+    assert (run / "eval_validation_w1_default.json").is_file()
+    with pytest.raises(KeyError, match="unknown set-up 'lab'"):
+        main(["posttrain", "--task", "T2", "--base", str(debug_generalist), "--setup", "lab", "--out", str(tmp_path / "x")])
+    assert not (tmp_path / "x").exists()  # refused before any work
+
+
+def test_the_suites_resolve_their_setups():
+    from delock.suites.registry import get_suite
+
+    tabletop = get_suite("tabletop")
+    assert tabletop.setup(None) == DEFAULT and tabletop.setup("deployment") is DEPLOYMENT
+    assert tabletop.setup_record(DEFAULT) is None  # older records read the same
+    assert tabletop.setup(tabletop.setup_record(DEPLOYMENT)) == DEPLOYMENT
+    assert tabletop.config(setup=DEPLOYMENT).setup == DEPLOYMENT
+    libero = get_suite("libero")
+    assert libero.setup(None) is None and libero.setup("default") is None
+    with pytest.raises(ValueError, match="no set-up but its default"):
+        libero.setup("deployment")
+
+
+def test_quality_runs_the_generalist_in_a_setup(debug_generalist, tmp_path):
+    from delock.evaluate import QualityConfig, quality
+
+    out = tmp_path / "q.json"
+    results = quality(QualityConfig(checkpoint=debug_generalist, trials=1, split="validation", out=out, setup="deployment"))
+    assert results and json.loads(out.read_text())["setup"] == "deployment"

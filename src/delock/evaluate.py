@@ -211,7 +211,8 @@ def evaluate_policy(policy, record: RunRecord | Mapping[str, Any], cfg: EvalConf
     guidance = GuidanceConfig(scale=guidance_scale, negative_prompts=record.negative_prompts, interval=interval,
                               rescale=rescale)
     act = chunk_policy(sampler, guidance, cfg.flow_steps, cfg.noise_seed, cfg.noise_scale_for(record.suite))
-    suite = get_suite(record.suite).config(image_size=sampler.image_size, action_repr=record.action_repr)
+    owner = get_suite(record.suite)
+    suite = owner.config(image_size=sampler.image_size, action_repr=record.action_repr, setup=owner.setup(record.setup))
     chosen = spec.conditions() if conditions is None else [spec.condition(c) for c in conditions]
     return [run_condition(act, spec.id, c, suite, cfg, guidance_scale, keep_trajectories) for c in chosen]
 
@@ -235,6 +236,7 @@ class EvalRunConfig:
     task: str | None = None               # with --remote: the task (default: the server checkpoint's)
     suite: str | None = None              # tabletop or libero (default: the run's recorded suite; --remote: tabletop)
     noise_scale: float | None = None      # the sampler's starting noise scale (None: the suite's; docs/model_card.md "Sampling from the noise's mean")
+    setup: str | None = None              # evaluate in this set-up of the suite (None: the run's own; docs/suite.md "Set-ups")
 
 
 def run(cfg: EvalRunConfig) -> dict:
@@ -246,13 +248,17 @@ def run(cfg: EvalRunConfig) -> dict:
     model, record = load_run(cfg.run)
     if cfg.suite is not None:
         record = record.replace(suite=cfg.suite)
+    if cfg.setup is not None:
+        suite = get_suite(record.suite)
+        record = record.replace(setup=suite.setup_record(suite.setup(cfg.setup)))
     w = cfg.guidance_scale
     if w is None:
         w = float(record.get("guidance_scale", 1.0))
     results = evaluate_policy(model, record, EvalConfig(trials=cfg.trials, split=cfg.split, noise_scale=cfg.noise_scale), w)
-    report = {"run": str(cfg.run), "guidance_scale": w, "split": cfg.split,
+    report = {"run": str(cfg.run), "guidance_scale": w, "split": cfg.split, "setup": record.setup,
               "conditions": [r.to_dict() for r in results]}
-    atomic_write_json(Path(cfg.run) / f"eval_{cfg.split}_w{w:g}.json", report)
+    where = "" if cfg.setup is None else f"_{cfg.setup}"
+    atomic_write_json(Path(cfg.run) / f"eval_{cfg.split}_w{w:g}{where}.json", report)
     _print_results(record.task, results)
     return report
 
@@ -277,12 +283,13 @@ def run_remote(cfg: EvalRunConfig) -> dict:
             raise ValueError(f"the server's checkpoint records no task of the {suite.name} suite ({task!r}); "
                              f"pass --task, one of {list(suite.tasks())}")
         w = policy.effective_guidance_scale
-        suite_config = suite.config(image_size=meta["image_size"], action_repr=meta["action_repr"])
+        suite_config = suite.config(image_size=meta["image_size"], action_repr=meta["action_repr"],
+                                    setup=suite.setup(cfg.setup))
         eval_cfg = EvalConfig(trials=cfg.trials, split=cfg.split, noise_scale=noise_scale)
         results = [run_condition(policy, task, c, suite_config, eval_cfg, w) for c in TASKS[task].conditions()]
     report = {"remote": cfg.remote, "checkpoint": meta.get("checkpoint"), "suite": suite.name, "task": task,
               "guidance_scale": w,
-              "negative_prompts": meta.get("negative_prompts"), "split": cfg.split,
+              "negative_prompts": meta.get("negative_prompts"), "split": cfg.split, "setup": cfg.setup or "default",
               "conditions": [r.to_dict() for r in results]}
     atomic_write_json(Path(cfg.run or "runs/remote") / f"eval_remote_{task}_{cfg.split}_w{w:g}.json", report)
     _print_results(task, results)
@@ -296,14 +303,17 @@ def _print_results(task: str, results: Sequence[ConditionResult]) -> None:
 
 
 def evaluate_all_tasks(model, action_repr: str, cfg: EvalConfig, tasks: Sequence[str] | None = None,
-                       suite: str = DEFAULT_SUITE) -> list[ConditionResult]:
-    """A model with no post-training (e.g. the generalist) on every condition of every task of a suite."""
+                       suite: str = DEFAULT_SUITE, setup: str | None = None) -> list[ConditionResult]:
+    """A model with no post-training (e.g. the generalist) on every condition of every task of a
+    suite, in one of its set-ups (None: the default)."""
     from delock.suites.spec import TASKS
 
+    owner = get_suite(suite)
+    setup_record = owner.setup_record(owner.setup(setup))
     out: list[ConditionResult] = []
-    for task in tasks or list(get_suite(suite).tasks()):
+    for task in tasks or list(owner.tasks()):
         record = RunRecord(kind="generalist", task=task, negative_prompts=(TASKS[task].train_prompt,),
-                           action_repr=action_repr, suite=suite)
+                           action_repr=action_repr, suite=suite, setup=setup_record)
         out += evaluate_policy(model, record, cfg)
     return out
 
@@ -320,6 +330,7 @@ class QualityConfig:
     threads: int = 1
     noise_scale: float | None = None  # the sampler's starting noise scale (None: the suite's; docs/model_card.md "Sampling from the noise's mean")
     execute_steps: int = 5           # actions of each chunk executed before replanning (`EvalConfig`)
+    setup: str | None = None         # a set-up of the suite (None: its default; docs/suite.md "Set-ups")
 
 
 def quality(cfg: QualityConfig) -> list[ConditionResult]:
@@ -333,7 +344,7 @@ def quality(cfg: QualityConfig) -> list[ConditionResult]:
     eval_cfg = EvalConfig(trials=cfg.trials, split=cfg.split, noise_scale=cfg.noise_scale, execute_steps=cfg.execute_steps)
     record = checkpoint_record(path)
     suite = record.suite
-    results = evaluate_all_tasks(model, record.action_repr, eval_cfg, suite=suite)
+    results = evaluate_all_tasks(model, record.action_repr, eval_cfg, suite=suite, setup=cfg.setup)
     print(f"| task | condition | prompt | success | 95% interval | meets {cfg.bar:.0%} |\n|---|---|---|---|---|---|")
     for r in results:
         lo, hi = r.interval
@@ -345,6 +356,6 @@ def quality(cfg: QualityConfig) -> list[ConditionResult]:
         label = str(cfg.checkpoint) if cfg.checkpoint else "delock/assets/generalist (shipped)"
         atomic_write_json(Path(cfg.out), {"checkpoint": label, "trials": cfg.trials, "split": cfg.split,
                                           "noise_scale": eval_cfg.noise_scale_for(suite),
-                                          "execute_steps": cfg.execute_steps,
+                                          "execute_steps": cfg.execute_steps, "setup": cfg.setup or "default",
                                           "conditions": [r.to_dict(with_trials=False) for r in results]})
     return results

@@ -60,6 +60,7 @@ class PosttrainConfig:
     threads: int = 1
     resume: bool = True
     sim_workers: int = 2           # simulator processes (LIBERO only)
+    setup: str | None = None       # the suite's set-up the demos come from (None: its default; docs/suite.md "Set-ups")
 
     def run_dir(self) -> Path:
         return self.out or Path("runs") / f"{self.task}-{self.recipe}-s{self.seed}"
@@ -91,12 +92,15 @@ def check_base(suite: str, base_path: Path | None) -> None:
                          f"pre-train one with `delock pretrain --suite {suite}` and pass its model/ as --base")
 
 
-def suite_config_for(suite: str, base: TinyVLA, base_record: RunRecord, base_path: Path, sim_workers: int = 2):
-    """The suite config a post-training run of `base` uses; a clear error if the base is not of that suite."""
+def suite_config_for(suite: str, base: TinyVLA, base_record: RunRecord, base_path: Path, sim_workers: int = 2,
+                     setup: str | None = None):
+    """The suite config a post-training run of `base` uses (in the named set-up; None: the
+    suite's default); a clear error if the base is not of that suite."""
     if base_record.suite != suite:
         raise ValueError(f"the base {base_path} was pre-trained on the {base_record.suite} suite, not {suite}")
-    return get_suite(suite).config(image_size=base.cfg.image_size, action_repr=base_record.action_repr,
-                                   sim_workers=sim_workers)
+    owner = get_suite(suite)
+    return owner.config(image_size=base.cfg.image_size, action_repr=base_record.action_repr,
+                        sim_workers=sim_workers, setup=owner.setup(setup))
 
 
 def train_recipe(recipe: Recipe, model, groups: ParamGroups, data, train_cfg: TrainConfig, run_dir: Path,
@@ -164,14 +168,15 @@ def run(cfg: PosttrainConfig) -> Path:
     base = load_policy(cfg.base)
     base_record = checkpoint_record(cfg.base)
     action_repr = base_record.action_repr
-    suite_config = suite_config_for(cfg.suite, base, base_record, cfg.base, cfg.sim_workers)
+    suite_config = suite_config_for(cfg.suite, base, base_record, cfg.base, cfg.sim_workers, cfg.setup)
     spec = TASKS[cfg.task]
     train_cfg = TrainConfig(steps=cfg.steps, batch_size=cfg.batch_size, lr=cfg.lr, seed=cfg.seed,
                             anchor_lambda=cfg.lam if recipe.vision == "anchored" else 0.0,
                             anchor_mode=cfg.anchor_mode, warmup_steps=min(100, cfg.steps // 10))
     datasets = task_datasets(recipe, cfg.task, cfg.demos, cfg.data_seed, suite_config)
     metadata = {"task": cfg.task, "trained_prompt": spec.train_prompt, "negative_prompts": [spec.train_prompt],
-                "base": "generalist" if Path(cfg.base) == GENERALIST else str(cfg.base), "demos": cfg.demos, "data_seed": cfg.data_seed, "suite": cfg.suite}
+                "base": "generalist" if Path(cfg.base) == GENERALIST else str(cfg.base), "demos": cfg.demos, "data_seed": cfg.data_seed, "suite": cfg.suite,
+                "setup": get_suite(cfg.suite).setup_record(get_suite(cfg.suite).setup(cfg.setup))}
     run_dir = cfg.run_dir()
     if not cfg.resume and run_dir.exists():
         raise FileExistsError(f"{run_dir} exists; pass --resume or choose --out")

@@ -37,6 +37,8 @@ class RunRecord:
     action_repr: the action representation the model was trained on.
     guidance_scale: the w chosen for the run on validation seeds (None: not chosen; w = 1).
     base: what the run was post-trained from ("generalist" = the shipped one, else a path).
+    setup: the set-up its demos came from and its evaluations run in, as its suite stores one
+        (`Suite.setup_record`; None: the suite's default, as every run before set-ups existed).
     extra: everything else the run records, verbatim.
     """
 
@@ -50,6 +52,7 @@ class RunRecord:
     action_repr: str = "absolute"
     guidance_scale: float | None = None
     base: str | None = None
+    setup: Mapping[str, Any] | None = None
     extra: Mapping[str, Any] = field(default_factory=dict)
     schema: int = SCHEMA_VERSION
 
@@ -65,6 +68,8 @@ class RunRecord:
         if isinstance(self.negative_prompts, str) or not all(isinstance(p, str) for p in self.negative_prompts):
             raise ValueError(f"negative_prompts must be a sequence of str, got {self.negative_prompts!r}")
         object.__setattr__(self, "negative_prompts", tuple(self.negative_prompts))
+        if self.setup is not None and not isinstance(self.setup, Mapping):
+            raise ValueError(f"setup must be a mapping (a suite's set-up record) or None, got {self.setup!r}")
         if self.guidance_scale is not None and not self.guidance_scale >= 0:
             raise ValueError(f"guidance_scale must be >= 0, got {self.guidance_scale}")
         if not 0 <= self.schema <= SCHEMA_VERSION:
@@ -120,7 +125,7 @@ def as_record(record: RunRecord | Mapping[str, Any]) -> RunRecord:
 
 
 _ORDER = ("schema", "backend", "suite", "kind", "task", "recipe", "trained_prompt", "negative_prompts", "action_repr",
-          "guidance_scale", "base")
+          "guidance_scale", "base", "setup")
 _FIELDS = frozenset(_ORDER)
 
 

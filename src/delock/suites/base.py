@@ -30,9 +30,17 @@ class Suite(Protocol):
         """The suite's task ids (needs no simulator)."""
 
     def config(self, image_size: int = 64, action_repr: str | None = None, sim_workers: int = 2,
-               **options: Any) -> Any:
-        """The suite's frozen config (action_repr None: the config's own default); `options` are
-        config fields of this suite's own."""
+               setup: Any = None, **options: Any) -> Any:
+        """The suite's frozen config (action_repr None: the config's own default; setup None: the
+        suite's default set-up, else one `setup()` returned); `options` are config fields of this
+        suite's own."""
+
+    def setup(self, spec: str | Mapping[str, Any] | None) -> Any:
+        """The suite's set-up (what the cameras see, how commands are executed): by name, from the
+        dict a run record or dataset stored, or None for the default; a clear error for one it has not."""
+
+    def setup_record(self, setup: Any) -> Mapping[str, Any] | None:
+        """What a run record stores of a set-up (None: the default, so older records read the same)."""
 
     def owns(self, config: Any) -> bool:
         """Whether `config` is this suite's config type."""

@@ -29,10 +29,20 @@ class LiberoSuite:
         return TASK_IDS
 
     def config(self, image_size: int = 64, action_repr: str | None = None, sim_workers: int = 2,
-               **options: Any) -> LiberoConfig:
+               setup: Any = None, **options: Any) -> LiberoConfig:
+        self.setup(setup)  # the default (None) only
         self.check_available()
         extra = {} if action_repr is None else {"action_repr": action_repr}
         return LiberoConfig(image_size=image_size, workers=sim_workers, **extra, **options)
+
+    def setup(self, spec: Any) -> None:
+        """LIBERO's scenes come as the benchmark renders them: its one set-up is the default (None)."""
+        if spec not in (None, "default"):
+            raise ValueError(f"the libero suite has no set-up but its default, got {spec!r}")
+        return None
+
+    def setup_record(self, setup: Any) -> None:
+        return None
 
     def owns(self, config: Any) -> bool:
         return isinstance(config, LiberoConfig)

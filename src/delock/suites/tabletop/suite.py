@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from collections.abc import Mapping
+from dataclasses import asdict, dataclass, field
 from typing import Any
 
 from delock.suites.tabletop.config import SuiteConfig
+from delock.suites.tabletop.setup import DEFAULT, Setup, get_setup
 
 # PretrainConfig field -> SuiteConfig field: the broad pre-training data's options
 PRETRAIN_OPTIONS = {"instructions_per_scene": "pretrain_instructions", "recovery_share": "pretrain_recovery",
@@ -33,9 +35,18 @@ class TabletopSuite:
         return tuple(TASKS)
 
     def config(self, image_size: int = 64, action_repr: str | None = None, sim_workers: int = 2,
-               **options: Any) -> SuiteConfig:
+               setup: Any = None, **options: Any) -> SuiteConfig:
         extra = {} if action_repr is None else {"action_repr": action_repr}
+        extra |= {} if setup is None else {"setup": setup}
         return SuiteConfig(image_size=image_size, **extra, **options)
+
+    def setup(self, spec: str | Mapping[str, Any] | None) -> Setup:
+        if spec is None:
+            return DEFAULT
+        return get_setup(spec) if isinstance(spec, str) else Setup.from_dict(dict(spec))
+
+    def setup_record(self, setup: Setup) -> Mapping[str, Any] | None:
+        return None if setup == DEFAULT else asdict(setup)
 
     def owns(self, config: Any) -> bool:
         return isinstance(config, SuiteConfig)
