@@ -180,3 +180,82 @@ def test_quality_runs_the_generalist_in_a_setup(debug_generalist, tmp_path):
     out = tmp_path / "q.json"
     results = quality(QualityConfig(checkpoint=debug_generalist, trials=1, split="validation", out=out, setup="deployment"))
     assert results and json.loads(out.read_text())["setup"] == "deployment"
+
+
+def test_a_setup_range_draws_within_itself_and_deployment_lies_outside_the_training_one():
+    from delock.suites.tabletop.setup import TRAINING, SetupRange, get_setup_range
+
+    rng = np.random.default_rng(0)
+    drawn = [TRAINING.draw(rng) for _ in range(200)]
+    assert all(TRAINING.outside(s) == () for s in drawn)
+    assert len({s.rotation_deg for s in drawn}) == 200  # every axis varies
+    assert min(s.rotation_deg for s in drawn) < -8 and max(s.rotation_deg for s in drawn) > 8
+    assert TRAINING.draw(np.random.default_rng(5)) == TRAINING.draw(np.random.default_rng(5))
+    assert set(TRAINING.outside(DEPLOYMENT)) >= {"light", "tint", "haze", "rotation_deg", "offset"}
+    assert TRAINING.outside(DEFAULT) == ()
+    assert SetupRange.from_dict(json.loads(json.dumps(dataclasses.asdict(TRAINING)))) == TRAINING
+    assert get_setup_range("training") is TRAINING
+    with pytest.raises(ValueError, match="low end above"):
+        SetupRange("bad", light=(1.1, 0.9))
+    with pytest.raises(ValueError, match="light"):
+        SetupRange("bad", light=(0.1, 1.0))  # a corner that is no valid set-up
+    with pytest.raises(KeyError, match="unknown set-up range"):
+        SuiteConfig(pretrain_setups="lab")
+
+
+def test_each_row_of_the_env_has_its_own_setup():
+    from delock.suites.tabletop.setup import setup_arrays
+
+    env, plain = TabletopEnv("T2", 3), TabletopEnv("T2", 3)
+    ref = plain.reset(range(3))
+    setups = [DEFAULT, DEPLOYMENT, EMBODIED]
+    obs = env.reset_to(plain.scenes, list(range(3)), setups)
+    for i, s in enumerate(setups):
+        for cam in ref["images"]:
+            np.testing.assert_array_equal(obs["images"][cam][i], s.appearance(ref["images"][cam][i:i + 1])[0])
+        np.testing.assert_allclose(obs["state"][i, :2], s.to_robot(env.ee[i]), atol=1e-6)
+    arrays = setup_arrays(setups)
+    np.testing.assert_allclose(arrays["linear"][2], EMBODIED.linear)
+    with pytest.raises(ValueError, match="needs 3 set-ups"):
+        env.reset_to(plain.scenes, None, setups[:2])
+
+
+def test_pretraining_scenes_draw_their_setups_from_the_range():
+    config = SuiteConfig(pretrain_setups="training", pretrain_instructions=2)
+    env = TabletopEnv("pretrain", 4, config)
+    from delock.suites.tabletop.env import VARIANT_STRIDE
+
+    env.reset([11, 12, 11 + VARIANT_STRIDE, 13])
+    assert env.setups[0] == env.setups[2]  # a scene's two instructions share its set-up
+    assert env.setups[0] != env.setups[1] and all(s != DEFAULT for s in env.setups)
+    again = TabletopEnv("pretrain", 4, config)
+    again.reset([11, 12, 11 + VARIANT_STRIDE, 13])
+    assert again.setups == env.setups
+    data = generate_demos("pretrain", 16, seed=2, config=SuiteConfig(action_repr="absolute", pretrain_setups="training"))
+    assert all("setup" in e for e in data.episodes) and data.meta["config"]["pretrain_setups"]["name"] == "training"
+    rng = np.random.default_rng(0)
+    env = TabletopEnv("pretrain", 200, SuiteConfig(action_repr="absolute", pretrain_setups="training"))
+    env.reset(range(5000, 5200))
+    while not env.done.all():
+        _, _, _, _, info = env.step(expert_actions(env, rng))
+    assert info["is_success"].mean() >= 0.95
+
+
+def test_pretrain_setup_range_is_the_tabletop_suites():
+    from delock.pretrain import PretrainConfig
+
+    assert PretrainConfig(setup_range="training").setup_range == "training"
+    with pytest.raises(ValueError, match="tabletop suite only"):
+        PretrainConfig(suite="libero", setup_range="training")
+
+
+def test_delock_pretrain_over_a_setup_range(tmp_path):
+    from delock.cli import main
+
+    main(["pretrain", "--episodes", "4", "--steps", "2", "--batch-size", "4", "--warmup-steps", "1", "--size", "debug",
+          "--setup-range", "training", "--out", str(tmp_path / "g")])
+    meta = json.loads((tmp_path / "g" / "model" / "metadata.json").read_text())
+    assert meta["pretrain"]["setup_range"] == "training"
+    with pytest.raises(KeyError, match="unknown set-up range"):
+        main(["pretrain", "--episodes", "4", "--steps", "2", "--size", "debug", "--setup-range", "lab",
+              "--out", str(tmp_path / "h")])

@@ -45,7 +45,7 @@ from delock.train import TrainConfig, plot_loss_curve, train
 # The suite-specific options of PretrainConfig and their defaults (a suite that does not list an
 # option in its `pretrain_options` refuses a value other than the default).
 SUITE_OPTION_DEFAULTS = {"instructions_per_scene": 1, "recovery_share": 0.0, "grip_timing": "arrive",
-                         "contrast_share": 0.0, "hold_out": False, "broad_mix": "base"}
+                         "contrast_share": 0.0, "hold_out": False, "broad_mix": "base", "setup_range": None}
 
 
 @dataclass(frozen=True)
@@ -80,6 +80,8 @@ class PretrainConfig:
     contrast_share: float = 0.0
     hold_out: bool = False
     broad_mix: str = "base"        # tabletop: how the broad scenes are drawn (suites.tabletop.pretrain.BROAD_MIXES)
+    # tabletop: each scene in a set-up drawn from this range (suites.tabletop.setup.SETUP_RANGES; None: the default set-up)
+    setup_range: str | None = None
     init: Path | None = None       # start from this checkpoint (same model config) instead of from scratch
     # the visual encoder's stride-2 conv channels (None: the size's own); each conv fewer doubles the
     # token grid's side: at 64 px, (16, 48) gives 8 × 8 image tokens per camera instead of 4 × 4

@@ -5,7 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Literal
 
-from delock.suites.tabletop.setup import Setup
+from delock.suites.tabletop.setup import Setup, SetupRange, get_setup_range
 
 ACTION_REPRS: tuple[str, ...] = ("delta", "absolute")
 GRIP_TIMINGS: tuple[str, ...] = ("arrive", "settle")
@@ -45,6 +45,9 @@ class SuiteConfig:
         every generalist up to v6 saw them).
     setup: the deployment's appearance and embodiment (`setup.Setup`; a dict as `asdict` wrote
         it is read back); the default is the identity.
+    pretrain_setups: a range of set-ups (`setup.SetupRange`, or a name of `setup.SETUP_RANGES`)
+        each pre-training scene draws its own from (both instruction variants share it); None:
+        every scene in `setup`.
     """
 
     image_size: int = 64
@@ -61,8 +64,15 @@ class SuiteConfig:
     pretrain_hold_out: bool = False
     pretrain_mix: str = "base"
     setup: Setup = field(default_factory=Setup)
+    pretrain_setups: SetupRange | None = None
 
     def __post_init__(self) -> None:
+        if isinstance(self.pretrain_setups, str):
+            object.__setattr__(self, "pretrain_setups", get_setup_range(self.pretrain_setups))
+        elif isinstance(self.pretrain_setups, dict):
+            object.__setattr__(self, "pretrain_setups", SetupRange.from_dict(self.pretrain_setups))
+        if self.pretrain_setups is not None and not isinstance(self.pretrain_setups, SetupRange):
+            raise ValueError(f"pretrain_setups must be a SetupRange, its name or None, got {self.pretrain_setups!r}")
         if isinstance(self.setup, dict):
             object.__setattr__(self, "setup", Setup.from_dict(self.setup))
         if not isinstance(self.setup, Setup):

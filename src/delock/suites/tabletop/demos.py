@@ -14,6 +14,7 @@ from delock.suites import spec
 from delock.suites.tabletop.config import SuiteConfig
 from delock.suites.tabletop.env import ACTION_DIM, MAX_OBJECTS, SOURCES, STATE_DIM, VARIANT_STRIDE, TabletopEnv
 from delock.suites.tabletop.expert import SLIP_PHASES, commands_to_actions, expert_commands, slip_grip
+from delock.suites.tabletop.setup import DEFAULT
 from delock.suites.tabletop.world import KIND_CLASSES
 
 _FRAME_KEYS = ("state", "actions_delta", "actions_absolute")  # (F, 3) each; plus grounding (F, 4) and objects
@@ -109,7 +110,8 @@ def _rollout_batch(env: TabletopEnv, seeds: np.ndarray, condition, rng: np.rando
             "meta": {"seed": int(seeds[i]), "prompt": sc.prompt, "family": sc.family, "cameras": list(sc.cameras),
                      "condition": None if env.condition is None else env.condition.name,
                      "acted_on": info["acted_on"][i], "length": length,
-                     "slip": SLIP_PHASES[phase[i]] if slipped[i] else None},
+                     "slip": SLIP_PHASES[phase[i]] if slipped[i] else None,
+                     **({} if env.setups[i] == DEFAULT else {"setup": asdict(env.setups[i])})},
         })
     return out
 

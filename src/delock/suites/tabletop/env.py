@@ -30,6 +30,7 @@ from delock.suites.tabletop.probes import condition_scene
 from delock.suites.tabletop.render import Camera, wrist_half
 from delock.suites.tabletop.scene import GOAL_KINDS, Scene
 from delock.suites.tabletop.sprites import OBJECT_ID, door_bin
+from delock.suites.tabletop.setup import Setup, setup_arrays
 from delock.suites.tabletop.world import (ALL_KINDS, BODIES, EE_BOUND, FIXTURES, HANDLE_TOL, KIND_CLASSES, SHADOW_OFFSET,
                                            STACK_OFFSET, STACK_TOL)
 
@@ -114,6 +115,38 @@ class TabletopEnv:
         self._locked = np.zeros(n, dtype=bool)
         self._grasped: list[str | None] = [None] * n
         self._placed: list[str | None] = [None] * n
+        self._use_setups([self.config.setup] * n)
+
+    def _use_setups(self, setups: Sequence[Setup]) -> None:
+        """Per-row set-ups (`setup.Setup`): the light each row's cameras see, each row's robot frame."""
+        self.setups = list(setups)
+        self._setup = setup_arrays(self.setups)
+        self._looks = any(s.changes_appearance for s in self.setups)
+        self._moves = any(s.changes_embodiment for s in self.setups)
+
+    # -- the robot's frame (each row's set-up; the identity touches nothing) ------------------------
+    def to_table(self, robot_xy: np.ndarray) -> np.ndarray:
+        """Robot-frame points (n, 2), one per row, -> table units."""
+        if not self._moves:
+            return robot_xy
+        return np.einsum("nij,nj->ni", self._setup["linear"], robot_xy) + self._setup["offset"]
+
+    def to_robot(self, table_xy: np.ndarray) -> np.ndarray:
+        if not self._moves:
+            return table_xy
+        return np.einsum("nij,nj->ni", self._setup["inverse"], table_xy - self._setup["offset"])
+
+    def motion_to_table(self, robot_d: np.ndarray) -> np.ndarray:
+        return robot_d if not self._moves else np.einsum("nij,nj->ni", self._setup["linear"], robot_d)
+
+    def motion_to_robot(self, table_d: np.ndarray) -> np.ndarray:
+        return table_d if not self._moves else np.einsum("nij,nj->ni", self._setup["inverse"], table_d)
+
+    def _appearance(self, frames: np.ndarray) -> np.ndarray:
+        if not self._looks:
+            return frames
+        out = frames.astype(np.float32) * self._setup["gain"][:, None, None, :] + self._setup["haze"][:, None, None, None]
+        return np.clip(np.rint(out), 0, 255).astype(np.uint8)
 
     # -- reset -------------------------------------------------------------------------------------
     def resolve_condition(self, condition: spec.Condition | str | None) -> spec.Condition | None:
@@ -140,22 +173,31 @@ class TabletopEnv:
         if len(seeds) != self.num_envs:
             raise ValueError(f"reset needs {self.num_envs} seeds, got {len(seeds)}")
         self.condition = self.resolve_condition(condition)
-        scenes = []
+        scenes, setups = [], []
+        drawn = self.task is None and self.config.pretrain_setups is not None
         for seed in seeds:
             if self.task is None:
                 variant, scene_seed = divmod(seed, VARIANT_STRIDE)
                 scenes.append(pretrain_scene(_seed_rng(scene_seed), self.config.pretrain_task_mix, variant,
                                              self.config.pretrain_contrast, self.config.pretrain_hold_out,
                                              broad_mix(self.config.pretrain_mix)))
+                if drawn:  # from its own stream: a scene's instruction variants share it
+                    setups.append(self.config.pretrain_setups.draw(np.random.default_rng([scene_seed, 0x5E7])))
             else:
                 scenes.append(condition_scene(self.task.id, _seed_rng(seed), self.condition))
-        return self.reset_to(scenes, seeds)
+        return self.reset_to(scenes, seeds, setups if drawn else None)
 
-    def reset_to(self, scenes: Sequence[Scene], seeds: Sequence[int] | None = None) -> dict:
-        """Start episodes from given scenes (one per environment); `seeds` label them."""
+    def reset_to(self, scenes: Sequence[Scene], seeds: Sequence[int] | None = None,
+                 setups: Sequence[Setup] | None = None) -> dict:
+        """Start episodes from given scenes (one per environment); `seeds` label them; `setups`
+        (one per environment; default: the config's) say what each row's cameras see and its robot frame."""
         if len(scenes) != self.num_envs:
             raise ValueError(f"reset_to needs {self.num_envs} scenes, got {len(scenes)}")
+        if setups is not None and len(setups) != self.num_envs:
+            raise ValueError(f"reset_to needs {self.num_envs} set-ups, got {len(setups)}")
         self._allocate()
+        if setups is not None:
+            self._use_setups(setups)
         self.seeds = np.arange(self.num_envs, dtype=np.int64) if seeds is None else np.asarray(seeds, dtype=np.int64)
         self.scenes = list(scenes)
         for i, sc in enumerate(self.scenes):
@@ -268,11 +310,11 @@ class TabletopEnv:
         a = self._validate(actions)
         live = ~self._done
         ms = self.config.max_step
-        setup = self.config.setup  # actions are in the robot's frame (the identity by default)
+        # actions are in each row's robot frame (the identity by default)
         if self.config.action_repr == "delta":
-            d = setup.motion_to_table(a[:, :2] * ms)
+            d = self.motion_to_table(a[:, :2] * ms)
         else:
-            d = np.clip(setup.to_table(a[:, :2]) - self.ee, -ms, ms)
+            d = np.clip(self.to_table(a[:, :2]) - self.ee, -ms, ms)
         self.ee = np.where(live[:, None], np.clip(self.ee + d, -EE_BOUND, EE_BOUND), self.ee)
 
         rows = np.flatnonzero(live & (self.held_door >= 0))
@@ -383,7 +425,7 @@ class TabletopEnv:
     def state(self) -> np.ndarray:
         holding = (self.held_obj >= 0) | (self.held_door >= 0)
         aperture = np.where(self.grip_closed, np.where(holding, 0.0, -1.0), 1.0)
-        ee = self.config.setup.to_robot(self.ee)  # the policy reads its own frame
+        ee = self.to_robot(self.ee)  # the policy reads its own frame
         return np.concatenate([ee, aperture[:, None]], axis=1).astype(np.float32)
 
     def _layers(self) -> list[tuple[np.ndarray, np.ndarray]]:
@@ -415,7 +457,7 @@ class TabletopEnv:
         images = {}
         for name, cam in self.cameras.items():
             cam.set_view(self.ee)
-            images[name] = self.config.setup.appearance(cam.render(layers, rows))
+            images[name] = self._appearance(cam.render(layers, rows))
         return {
             "images": images,
             "image_masks": {c: m.copy() for c, m in self.image_masks.items()},

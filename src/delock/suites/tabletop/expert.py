@@ -122,13 +122,12 @@ def expert_commands(env: TabletopEnv, rng: np.random.Generator, target: str = "p
 
 def commands_to_actions(env: TabletopEnv, disp: np.ndarray, grip: np.ndarray, action_repr: str | None = None) -> np.ndarray:
     """Actions (n, 3) in `action_repr` (default: the env's) that command `disp` and `grip`: `disp`
-    in table units, the actions in the robot's frame (`SuiteConfig.setup`)."""
+    in table units, the actions in each row's robot frame (`TabletopEnv.setups`)."""
     repr_ = action_repr or env.config.action_repr
-    setup = env.config.setup
     if repr_ == "delta":
-        xy = setup.motion_to_robot(disp) / env.config.max_step
+        xy = env.motion_to_robot(disp) / env.config.max_step
     elif repr_ == "absolute":
-        xy = setup.to_robot(env.ee + disp)
+        xy = env.to_robot(env.ee + disp)
     else:
         raise ValueError(f"unknown action_repr {repr_!r}")
     return np.concatenate([np.clip(xy, -1.0, 1.0), grip[:, None]], axis=1)

@@ -111,6 +111,67 @@ class Setup:
         return table_d if not self.changes_embodiment else np.asarray(table_d) @ np.linalg.inv(self.linear).T
 
 
+Interval = tuple[float, float]
+
+
+@dataclass(frozen=True)
+class SetupRange:
+    """A declared range of set-ups (each axis an interval, drawn uniformly): what a generalist is
+    pre-trained over (`SuiteConfig.pretrain_setups`), as pi0.5 is a generalist over robots and rooms."""
+
+    name: str
+    light: Interval = (1.0, 1.0)
+    tint: tuple[Interval, Interval, Interval] = ((1.0, 1.0), (1.0, 1.0), (1.0, 1.0))
+    haze: Interval = (0.0, 0.0)
+    rotation_deg: Interval = (0.0, 0.0)
+    scale: Interval = (1.0, 1.0)
+    offset: tuple[Interval, Interval] = ((0.0, 0.0), (0.0, 0.0))
+
+    def __post_init__(self) -> None:
+        def interval(v) -> Interval:
+            lo, hi = (float(x) for x in v)
+            if not lo <= hi:
+                raise ValueError(f"set-up range {self.name!r}: interval {v!r} has its low end above its high end")
+            return lo, hi
+
+        for name in ("light", "haze", "rotation_deg", "scale"):
+            object.__setattr__(self, name, interval(getattr(self, name)))
+        if len(self.tint) != 3 or len(self.offset) != 2:
+            raise ValueError(f"set-up range {self.name!r}: tint needs 3 intervals and offset 2")
+        object.__setattr__(self, "tint", tuple(interval(v) for v in self.tint))
+        object.__setattr__(self, "offset", tuple(interval(v) for v in self.offset))
+        for end in (0, 1):  # both corners must be valid set-ups
+            self._at(lambda iv: iv[end])
+
+    def _at(self, pick) -> Setup:
+        return Setup(f"{self.name}", light=pick(self.light), tint=tuple(pick(t) for t in self.tint), haze=pick(self.haze),
+                     rotation_deg=pick(self.rotation_deg), scale=pick(self.scale),
+                     offset=tuple(pick(o) for o in self.offset))
+
+    @classmethod
+    def from_dict(cls, raw: dict) -> "SetupRange":
+        unknown = set(raw) - set(cls.__dataclass_fields__)
+        if unknown:
+            raise ValueError(f"unknown set-up range fields {sorted(unknown)}")
+        return cls(**raw)
+
+    def draw(self, rng: np.random.Generator) -> Setup:
+        """One set-up of the range (a fixed number of draws, so a seed gives the same one)."""
+        u = iter(rng.uniform(size=10))
+        return self._at(lambda iv: iv[0] + (iv[1] - iv[0]) * next(u))
+
+    def outside(self, setup: Setup) -> tuple[str, ...]:
+        """The axes on which `setup` lies outside this range."""
+        def out(v, iv):
+            return not iv[0] <= v <= iv[1]
+
+        axes = [("light", out(setup.light, self.light)), ("haze", out(setup.haze, self.haze)),
+                ("rotation_deg", out(setup.rotation_deg, self.rotation_deg)), ("scale", out(setup.scale, self.scale)),
+                ("tint", any(out(v, iv) for v, iv in zip(setup.tint, self.tint))),
+                ("offset", any(out(v, iv) for v, iv in zip(setup.offset, self.offset)))]
+        return tuple(name for name, o in axes if o)
+
+
 DEFAULT = Setup()
 # The benchmark v2 deployment (docs/suite.md, "Set-ups"): the robot's frame turned and shifted, a
 # cool, dim light. A cast moves colours toward each other, so it is a mild one (the small-scale
@@ -118,9 +179,30 @@ DEFAULT = Setup()
 DEPLOYMENT = Setup("deployment", light=0.85, tint=(0.85, 0.95, 1.15), haze=12.0, rotation_deg=25.0, scale=1.0,
                    offset=(0.15, -0.10))
 SETUPS: dict[str, Setup] = {s.name: s for s in (DEFAULT, DEPLOYMENT)}
+# The range benchmark v2's generalist is pre-trained over; `deployment` lies outside it on every
+# axis but the scale (tests/test_setup.py).
+TRAINING = SetupRange("training", light=(0.9, 1.1), tint=((0.93, 1.07),) * 3, haze=(0.0, 6.0),
+                      rotation_deg=(-10.0, 10.0), scale=(0.9, 1.1), offset=((-0.05, 0.05),) * 2)
+SETUP_RANGES: dict[str, SetupRange] = {r.name: r for r in (TRAINING,)}
 
 
 def get_setup(name: str) -> Setup:
     if name not in SETUPS:
         raise KeyError(f"unknown set-up {name!r}; choose from {sorted(SETUPS)}")
     return SETUPS[name]
+
+
+def get_setup_range(name: str) -> SetupRange:
+    if name not in SETUP_RANGES:
+        raise KeyError(f"unknown set-up range {name!r}; choose from {sorted(SETUP_RANGES)}")
+    return SETUP_RANGES[name]
+
+
+def setup_arrays(setups) -> dict[str, np.ndarray]:
+    """Per-row arrays of a batch of set-ups (the env's vectorized form): gain (n, 3), haze (n,),
+    linear (n, 2, 2), its inverse, offset (n, 2)."""
+    linear = np.stack([s.linear for s in setups])
+    return {"gain": np.array([[s.light * g for g in s.tint] for s in setups], dtype=np.float32),
+            "haze": np.array([s.haze for s in setups], dtype=np.float32),
+            "linear": linear, "inverse": np.linalg.inv(linear),
+            "offset": np.array([s.offset for s in setups], dtype=np.float64)}
