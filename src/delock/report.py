@@ -149,6 +149,57 @@ def summary_table(jobs: list[dict], tasks) -> str:
     return "\n".join(lines)
 
 
+PAIRWISE_COLUMNS = ("novel", "concept", "spatial", "OOD", "trained")
+
+
+def paired_trials(jobs: list[dict], a: str, b: str, column: str, tasks) -> dict:
+    """{(task, training seed): array of A − B} over the trials of the conditions in `column`
+    (`_summary_groups`), paired by condition and test seed; only (task, seed) both recipes ran."""
+    import numpy as np
+
+    runs: dict = defaultdict(dict)  # (recipe, task, seed) -> {(condition, trial seed): success}
+    for job in jobs:
+        recipe, seed = job["job"]["recipe"], job["job"]["seed"]
+        if recipe not in (a, b):
+            continue
+        for c in job["conditions"]:
+            if c["task"] in tasks and column in _summary_groups(c["task"], c["condition"]):
+                for t in c.get("per_trial", []):
+                    runs[(recipe, c["task"], seed)][(c["condition"], t["seed"])] = float(t["success"])
+    out = {}
+    for (recipe, task, seed), trials in runs.items():
+        other = runs.get((b, task, seed)) if recipe == a else None
+        if other:
+            shared = sorted(trials.keys() & other.keys())
+            if shared:
+                out[(task, seed)] = np.array([trials[k] - other[k] for k in shared])
+    return out
+
+
+def pairwise_table(jobs: list[dict], tasks, samples: int = 4000) -> str:
+    """Every pair of post-trained recipes: the paired difference in success (row − column recipe,
+    percentage points) with its 95% bootstrap interval (`stats.paired_bootstrap`) per summary
+    column, and who is ahead where the interval excludes 0 with >= 3 training seeds ("level" otherwise)."""
+    from delock.stats import paired_bootstrap
+
+    recipes = [r for r in RECIPE_ORDER if r != "pretrained" and any(j["job"]["recipe"] == r for j in jobs)]
+    lines = ["| A | B | " + " | ".join(f"{c}: A − B [95%]" for c in PAIRWISE_COLUMNS) + " |",
+             "|" + "---|" * (len(PAIRWISE_COLUMNS) + 2)]
+    for i, a in enumerate(recipes):
+        for b in recipes[i + 1:]:
+            cells = []
+            for column in PAIRWISE_COLUMNS:
+                diffs = paired_trials(jobs, a, b, column, tasks)
+                if not diffs:
+                    cells.append("–")
+                    continue
+                d = paired_bootstrap(diffs, samples=samples)
+                who = {"A": a, "B": b, "level": "level"}[d.verdict]
+                cells.append(f"{100 * d.mean:+.1f} [{100 * d.low:+.1f}, {100 * d.high:+.1f}] {who}")
+            lines.append(f"| {a} | {b} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
 def write_report(out: Path, cfg, wall_seconds: float | None = None) -> str:
     out = Path(out)
     jobs = load_jobs(out)
@@ -176,6 +227,10 @@ def write_report(out: Path, cfg, wall_seconds: float | None = None) -> str:
              summary_table(jobs, cfg.tasks),
              *(["\n## Novel-prompt successes per training seed (summed over the run's tasks)\n",
                 per_seed_table(jobs, cfg.tasks)] if cfg.seeds > 1 else []),
+             "\n## Pairwise differences (paired over training seeds, conditions and test seeds; percentage points)\n",
+             "Two-stage bootstrap: training seeds within each task, then trials (`delock.stats`). A recipe is "
+             "named ahead only where the interval excludes 0 and there are at least 3 training seeds.\n",
+             pairwise_table(jobs, cfg.tasks),
              "\n## Hyperparameters chosen on validation seeds\n",
              lambda_line(out),
              selection_table(jobs)]
