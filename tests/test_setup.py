@@ -259,3 +259,23 @@ def test_delock_pretrain_over_a_setup_range(tmp_path):
     with pytest.raises(KeyError, match="unknown set-up range"):
         main(["pretrain", "--episodes", "4", "--steps", "2", "--size", "debug", "--setup-range", "lab",
               "--out", str(tmp_path / "h")])
+
+
+def test_reproduce_runs_in_a_setup_and_a_run_keeps_its_setup(debug_generalist, tmp_path):
+    from delock.reproduce import ReproduceConfig
+    from delock.reproduce import run as reproduce
+    from delock.run import read_record
+
+    cfg = ReproduceConfig(tasks=("T6",), recipes=("sft", "delock"), trials=1, val_trials=1, steps=2, demos=2,
+                          guidance_scales=(1.0,), lam=0.01, workers=1, out=tmp_path / "v2", base=debug_generalist,
+                          analysis=False, setup="deployment")
+    out = reproduce(cfg)
+    tables = (out / "tables.md").read_text()
+    assert "set-up deployment" in tables.splitlines()[0] and "## Pairwise differences" in tables
+    for recipe in ("sft", "delock"):
+        assert Setup.from_dict(read_record(out / "runs" / f"T6-{recipe}-s0").setup) == DEPLOYMENT
+    with pytest.raises(ValueError, match="was run in set-up 'deployment'"):
+        reproduce(dataclasses.replace(cfg, setup="default"))
+    with pytest.raises(KeyError, match="unknown set-up"):
+        reproduce(dataclasses.replace(cfg, setup="lab", out=tmp_path / "other"))
+    assert not (tmp_path / "other").exists()

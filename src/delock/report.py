@@ -209,6 +209,9 @@ def write_report(out: Path, cfg, wall_seconds: float | None = None) -> str:
     suite = getattr(cfg, "suite", DEFAULT_SUITE)
     if suite != DEFAULT_SUITE:  # the tables of another suite say so in their title
         label += f", {suite} suite"
+    setup = getattr(cfg, "setup", "default")
+    if setup != "default":  # and those of another set-up
+        label += f", set-up {setup}"
     header = (f"# delock reproduce — {label}\n\n"
               f"date {time.strftime('%Y-%m-%d')}, {cfg.seeds} training seed(s), {cfg.trials} test trials per condition, "
               f"{cfg.steps} post-training steps, λ = {cfg.lam:g}"

@@ -19,6 +19,7 @@ Before the main jobs, λ is chosen on validation seeds (delock_no_cpg on `lam_ta
 from __future__ import annotations
 
 import dataclasses
+import json
 import shutil
 import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -61,6 +62,9 @@ class ReproduceConfig:
     analysis: bool = True          # attention (T3), counterfactual (T7), lock-in meter, probes (tabletop only)
     suite: str = DEFAULT_SUITE     # tabletop or libero (LIBERO: T1, T2, T5, T6; needs --base)
     sim_workers: int = 1           # simulator processes per job (LIBERO only; jobs already run in parallel)
+    # the suite's set-up every demo and evaluation is in (docs/suite.md "Set-ups"; "deployment": benchmark v2's
+    # candidate, which needs a generalist pre-trained over the training range to mean anything)
+    setup: str = "default"
 
     def resolved(self) -> "ReproduceConfig":
         from delock.posttrain import DEFAULT_LAMBDA, GENERALIST, POSTTRAIN_STEPS, check_base
@@ -199,13 +203,13 @@ def train_job(job: Job, cfg: ReproduceConfig, recipe, base) -> tuple[Path, bool,
     if not shared:
         base_record = checkpoint_record(cfg.base)
         # the suite's config from the base (checks the base was pre-trained on this suite)
-        suite = suite_config_for(cfg.suite, base, base_record, cfg.base, cfg.sim_workers)
+        suite = suite_config_for(cfg.suite, base, base_record, cfg.base, cfg.sim_workers, cfg.setup)
         spec = TASKS[job.task]
         # Demo data depends on the training seed too, so seeds differ in data and in optimization.
         datasets = task_datasets(recipe, job.task, cfg.demos, 1000 * job.seed, suite)
         meta = {"task": job.task, "trained_prompt": spec.train_prompt, "negative_prompts": [spec.train_prompt],
                 "base": "generalist" if Path(cfg.base) == GENERALIST else str(cfg.base), "demos": cfg.demos,
-                "data_seed": 1000 * job.seed, "suite": cfg.suite}
+                "data_seed": 1000 * job.seed, "suite": cfg.suite, "setup": setup_record(cfg)}
         post_train(recipe, base, datasets, train_cfg, train_dir, meta, base_record.action_repr, progress=False)
     return train_dir, shared, lam
 
@@ -271,7 +275,7 @@ def base_results(cfg: ReproduceConfig) -> dict:
     torch.set_num_threads(1)
     action_repr = checkpoint_record(cfg.base).action_repr
     results = evaluate_all_tasks(load_policy(cfg.base), action_repr, EvalConfig(trials=cfg.trials, split="test"),
-                                 tasks=missing, suite=cfg.suite)
+                                 tasks=missing, suite=cfg.suite, setup=cfg.setup)
     out = {"job": {"recipe": "pretrained", "task": "all", "seed": 0},
            "conditions": done + [r.to_dict() for r in results]}
     atomic_write_json(path, out)
@@ -315,13 +319,31 @@ def _run_jobs(jobs: list[Job], cfg: ReproduceConfig, out: Path, desc: str) -> No
     bar.close()
 
 
+def setup_record(cfg: ReproduceConfig):
+    """What the run's records store of its set-up (None: the suite's default)."""
+    suite = get_suite(cfg.suite)
+    return suite.setup_record(suite.setup(cfg.setup))
+
+
+def check_setup(out: Path, cfg: ReproduceConfig) -> None:
+    """A run directory holds one set-up: resuming it in another is refused before any work."""
+    path = out / "setup.json"
+    mine = {"setup": cfg.setup, "record": setup_record(cfg)}
+    if path.exists() and read_json(path) != json.loads(json.dumps(mine)):
+        raise ValueError(f"{out} was run in set-up {read_json(path)['setup']!r}, not {cfg.setup!r}: "
+                         "choose another --out")
+    atomic_write_json(path, mine)
+
+
 def run(cfg: ReproduceConfig) -> Path:
     from delock.recipes import get_recipe
     from delock.report import write_report
 
     cfg = cfg.resolved()
     out = Path(cfg.out)
+    setup_record(cfg)  # an unknown set-up is named before anything is written
     (out / "jobs" / "lam_sweep").mkdir(parents=True, exist_ok=True)
+    check_setup(out, cfg)
     atomic_write_json(out / "config.json", {k: str(v) if isinstance(v, Path) else v
                                             for k, v in dataclasses.asdict(cfg).items()})
     t0 = time.time()
