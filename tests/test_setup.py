@@ -78,11 +78,14 @@ def test_the_env_under_a_setup_reads_and_executes_in_the_robots_frame():
     np.testing.assert_allclose(delta.ee, before + EMBODIED.motion_to_table(np.array([0.5, 0.25]) * 0.1), atol=1e-9)
 
 
-def test_the_env_under_the_deployment_setup_sees_its_light():
-    env, plain = TabletopEnv("T6", 3, SuiteConfig(setup=DEPLOYMENT)), TabletopEnv("T6", 3)
+def test_the_env_under_a_setup_sees_its_light():
+    lit = Setup("lit", light=DEPLOYMENT.light, tint=DEPLOYMENT.tint, haze=DEPLOYMENT.haze)
+    env, plain = TabletopEnv("T6", 3, SuiteConfig(setup=lit)), TabletopEnv("T6", 3)
     obs, ref = env.reset(range(3)), plain.reset(range(3))
     for cam in ref["images"]:
-        np.testing.assert_array_equal(obs["images"][cam], DEPLOYMENT.appearance(ref["images"][cam]))
+        np.testing.assert_array_equal(obs["images"][cam], lit.appearance(ref["images"][cam]))
+    env, plain = TabletopEnv("T6", 3, SuiteConfig(setup=DEPLOYMENT)), TabletopEnv("T6", 3)
+    obs, ref = env.reset(range(3)), plain.reset(range(3))
     step = np.tile([0.5, 0.0, -1.0], (3, 1))  # the same command goes another way under the turned frame
     env.step(step)
     plain.step(step)
@@ -211,8 +214,9 @@ def test_each_row_of_the_env_has_its_own_setup():
     setups = [DEFAULT, DEPLOYMENT, EMBODIED]
     obs = env.reset_to(plain.scenes, list(range(3)), setups)
     for i, s in enumerate(setups):
-        for cam in ref["images"]:
-            np.testing.assert_array_equal(obs["images"][cam][i], s.appearance(ref["images"][cam][i:i + 1])[0])
+        if not s.changes_view:
+            for cam in ref["images"]:
+                np.testing.assert_array_equal(obs["images"][cam][i], s.appearance(ref["images"][cam][i:i + 1])[0])
         np.testing.assert_allclose(obs["state"][i, :2], s.to_robot(env.ee[i]), atol=1e-6)
     arrays = setup_arrays(setups)
     np.testing.assert_allclose(arrays["linear"][2], EMBODIED.linear)
@@ -279,3 +283,43 @@ def test_reproduce_runs_in_a_setup_and_a_run_keeps_its_setup(debug_generalist, t
     with pytest.raises(KeyError, match="unknown set-up"):
         reproduce(dataclasses.replace(cfg, setup="lab", out=tmp_path / "other"))
     assert not (tmp_path / "other").exists()
+
+
+def test_a_moved_camera_shows_the_default_image_turned_zoomed_and_shifted():
+    from delock.suites.tabletop.setup import IDENTITY_VIEW, view_points, view_source
+
+    assert DEFAULT.view_map("third_person") == IDENTITY_VIEW and not DEFAULT.changes_view
+    rows, cols, valid = view_source(IDENTITY_VIEW, 8)
+    assert valid.all() and (rows == np.arange(8)[:, None]).all() and (cols == np.arange(8)[None, :]).all()
+    shifted = Setup("s", view_shift=(0.125, 0.0))  # one pixel of 8 to the right
+    rows, cols, valid = view_source(shifted.view_map("third_person"), 8)
+    assert (cols[:, 1:] == np.arange(7)[None, :]).all() and not valid[:, 0].any() and valid[:, 1:].all()
+    turned = Setup("t", view_rotation_deg=10.0, view_zoom=1.2)
+    view = turned.view_map("third_person")
+    p = np.array([[0.3, 0.6], [0.5, 0.5]])
+    np.testing.assert_allclose(view_points(view, p)[1], [0.5, 0.5])  # the centre stays
+    a = math.radians(10.0)
+    np.testing.assert_allclose(view_points(view, p)[0] - 0.5,
+                               1.2 * np.array([[math.cos(a), math.sin(a)], [-math.sin(a), math.cos(a)]]) @ (p[0] - 0.5))
+    assert turned.view_map("wrist") == IDENTITY_VIEW  # the wrist camera is not turned
+    with pytest.raises(ValueError, match="view_rotation_deg"):
+        Setup("x", view_rotation_deg=30.0)
+    with pytest.raises(ValueError, match="wrist_zoom"):
+        Setup("x", wrist_zoom=0.9)  # the wrist camera renders no more than its own view
+    for zoom, pan in ((1.2, (1.0, -1.0)), (1.05, (-1.0, 0.3))):  # a panned wrist view stays within its render
+        assert view_source(Setup("w", wrist_zoom=zoom, wrist_pan=pan).view_map("wrist"), 64)[2].all()
+
+
+def test_the_env_draws_each_rows_camera_mount_and_labels_objects_where_it_shows_them():
+    env, plain = TabletopEnv("pretrain", 2), TabletopEnv("pretrain", 2)
+    ref = plain.reset([3, 4])
+    mount = Setup("mount", view_shift=(0.0625, 0.0), wrist_zoom=1.25, wrist_pan=(1.0, 0.0))  # 4 px right in the third-person image
+    obs = env.reset_to(plain.scenes, [3, 4], [DEFAULT, mount])
+    for cam in ref["images"]:
+        np.testing.assert_array_equal(obs["images"][cam][0], ref["images"][cam][0])  # row 0: the default
+    np.testing.assert_array_equal(obs["images"]["third_person"][1, :, 4:], ref["images"]["third_person"][1, :, :-4])
+    assert not np.array_equal(obs["images"]["wrist"][1], ref["images"]["wrist"][1])
+    points, before = env.object_points(), plain.object_points()
+    np.testing.assert_array_equal(points["third_person"][0], before["third_person"][0])
+    seen = ~np.isnan(before["third_person"][1, :, 0])
+    np.testing.assert_allclose(points["third_person"][1, seen, 1], before["third_person"][1, seen, 1] + 0.0625, atol=1e-6)

@@ -20,6 +20,7 @@ auto-reset: finished environments stay frozen (their flags stay set) until the n
 from __future__ import annotations
 
 from collections.abc import Sequence
+from functools import lru_cache
 
 import numpy as np
 
@@ -29,8 +30,9 @@ from delock.suites.tabletop.pretrain import broad_mix, pretrain_scene
 from delock.suites.tabletop.probes import condition_scene
 from delock.suites.tabletop.render import Camera, wrist_half
 from delock.suites.tabletop.scene import GOAL_KINDS, Scene
+from delock.suites.tabletop import palette
+from delock.suites.tabletop.setup import IDENTITY_VIEW, Setup, setup_arrays, view_points, view_source
 from delock.suites.tabletop.sprites import OBJECT_ID, door_bin
-from delock.suites.tabletop.setup import Setup, setup_arrays
 from delock.suites.tabletop.world import (ALL_KINDS, BODIES, EE_BOUND, FIXTURES, HANDLE_TOL, KIND_CLASSES, SHADOW_OFFSET,
                                            STACK_OFFSET, STACK_TOL)
 
@@ -46,6 +48,11 @@ VARIANT_STRIDE = 2**40
 
 def _seed_rng(seed: int) -> np.random.Generator:
     return np.random.default_rng(np.random.SeedSequence([int(seed), 0x5EED]))
+
+
+@lru_cache(maxsize=4096)
+def _view_source(view, size: int):
+    return view_source(view, size)
 
 
 class TabletopEnv:
@@ -123,6 +130,12 @@ class TabletopEnv:
         self._setup = setup_arrays(self.setups)
         self._looks = any(s.changes_appearance for s in self.setups)
         self._moves = any(s.changes_embodiment for s in self.setups)
+        self._views = {}  # camera -> per-row (rows, cols, valid) of the default image each pixel shows
+        for cam in self.cameras:
+            maps = [s.view_map(cam) for s in self.setups]
+            if any(m != IDENTITY_VIEW for m in maps):
+                parts = [_view_source(m, self.config.image_size) for m in maps]
+                self._views[cam] = tuple(np.stack(p) for p in zip(*parts))
 
     # -- the robot's frame (each row's set-up; the identity touches nothing) ------------------------
     def to_table(self, robot_xy: np.ndarray) -> np.ndarray:
@@ -141,6 +154,15 @@ class TabletopEnv:
 
     def motion_to_robot(self, table_d: np.ndarray) -> np.ndarray:
         return table_d if not self._moves else np.einsum("nij,nj->ni", self._setup["inverse"], table_d)
+
+    def _view(self, cam: str, frames: np.ndarray) -> np.ndarray:
+        """`cam`'s images as each row's camera mount sees them (beyond the render: the floor)."""
+        if cam not in self._views:
+            return frames
+        rows, cols, valid = self._views[cam]
+        out = frames[np.arange(self.num_envs)[:, None, None], rows, cols]
+        out[~valid] = palette.RGB[palette.idx("floor")]
+        return out
 
     def _appearance(self, frames: np.ndarray) -> np.ndarray:
         if not self._looks:
@@ -278,6 +300,9 @@ class TabletopEnv:
         out = {}
         for name, cam in self.cameras.items():
             rc = (self.project(name, self.obj_pos) + 0.5) / cam.size
+            if name in self._views:  # where each row's camera mount shows them
+                xy = np.stack([view_points(s.view_map(name), rc[i, :, ::-1]) for i, s in enumerate(self.setups)])
+                rc = xy[..., ::-1]
             seen = self.obj_present & np.all((rc >= 0) & (rc < 1), axis=-1)
             points = np.concatenate([rc, self.obj_kind[..., None]], axis=-1).astype(np.float32)
             points[~seen] = np.nan
@@ -457,7 +482,7 @@ class TabletopEnv:
         images = {}
         for name, cam in self.cameras.items():
             cam.set_view(self.ee)
-            images[name] = self._appearance(cam.render(layers, rows))
+            images[name] = self._appearance(self._view(name, cam.render(layers, rows)))
         return {
             "images": images,
             "image_masks": {c: m.copy() for c, m in self.image_masks.items()},

@@ -39,10 +39,19 @@ class Setup:
     rotation_deg: float = 0.0
     scale: float = 1.0
     offset: tuple[float, float] = (0.0, 0.0)
+    # cameras (`view_map`): the third-person image turned, zoomed about its centre and shifted
+    # (right, down; fractions of its side) — beyond its render lies the floor, as beyond the table;
+    # the wrist image zoomed in (a narrower field of view) and panned within the margin its zoom
+    # leaves (-1 … 1 per axis), so it never shows past its render
+    view_rotation_deg: float = 0.0
+    view_zoom: float = 1.0
+    view_shift: tuple[float, float] = (0.0, 0.0)
+    wrist_zoom: float = 1.0
+    wrist_pan: tuple[float, float] = (0.0, 0.0)
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "tint", tuple(float(g) for g in self.tint))
-        object.__setattr__(self, "offset", tuple(float(o) for o in self.offset))
+        for name in ("tint", "offset", "view_shift", "wrist_pan"):
+            object.__setattr__(self, name, tuple(float(g) for g in getattr(self, name)))
         if not self.name or not isinstance(self.name, str):
             raise ValueError(f"a set-up needs a name, got {self.name!r}")
         if not 0.2 <= self.light <= 2.0:
@@ -57,6 +66,17 @@ class Setup:
             raise ValueError(f"scale must be in [0.5, 2.0], got {self.scale!r}")
         if len(self.offset) != 2 or not all(abs(o) <= 0.5 for o in self.offset):
             raise ValueError(f"offset must be (x, y) with each within 0.5 table units, got {self.offset!r}")
+        # a camera turned further could swap what is left and right in its image
+        if not -15.0 <= self.view_rotation_deg <= 15.0:
+            raise ValueError(f"view_rotation_deg must be in [-15, 15], got {self.view_rotation_deg!r}")
+        if not 0.75 <= self.view_zoom <= 1.33:
+            raise ValueError(f"view_zoom must be in [0.75, 1.33], got {self.view_zoom!r}")
+        if len(self.view_shift) != 2 or not all(abs(x) <= 0.2 for x in self.view_shift):
+            raise ValueError(f"view_shift must be (right, down) with each within 0.2 of the image side, got {self.view_shift!r}")
+        if not 1.0 <= self.wrist_zoom <= 1.33:
+            raise ValueError(f"wrist_zoom must be in [1, 1.33] (the wrist camera renders no more than its view), got {self.wrist_zoom!r}")
+        if len(self.wrist_pan) != 2 or not all(abs(x) <= 1.0 for x in self.wrist_pan):
+            raise ValueError(f"wrist_pan must be (right, down) with each in [-1, 1], got {self.wrist_pan!r}")
 
     @classmethod
     def from_dict(cls, raw: dict) -> "Setup":
@@ -110,8 +130,29 @@ class Setup:
     def motion_to_robot(self, table_d: np.ndarray) -> np.ndarray:
         return table_d if not self.changes_embodiment else np.asarray(table_d) @ np.linalg.inv(self.linear).T
 
+    # -- cameras ---------------------------------------------------------------------------------
+    @property
+    def changes_view(self) -> bool:
+        return any(self.view_map(c) != IDENTITY_VIEW for c in ("third_person", "wrist"))
+
+    def view_map(self, camera: str) -> tuple[tuple[float, float, float, float], tuple[float, float]]:
+        """How `camera`'s image moves: a point p of the default image (x right, y down, fractions of
+        the side) appears at A · (p − ½) + ½ + t; returns (A row-major, t). The identity for the default."""
+        if camera == "wrist":  # a pan of ±1 moves the view to the edge of what the zoom leaves
+            angle, zoom = 0.0, self.wrist_zoom
+            shift = tuple(p * (zoom - 1.0) / 2 for p in self.wrist_pan)
+        else:
+            angle, zoom, shift = self.view_rotation_deg, self.view_zoom, self.view_shift
+        a = math.radians(angle)  # positive: the image content turns counter-clockwise as seen
+        c, s = math.cos(a), math.sin(a)
+        return (zoom * c, zoom * s, -zoom * s, zoom * c), (float(shift[0]), float(shift[1]))
+
 
 Interval = tuple[float, float]
+SCALAR_AXES = ("light", "haze", "rotation_deg", "scale", "view_rotation_deg", "view_zoom", "wrist_zoom")
+VECTOR_AXES = {"tint": 3, "offset": 2, "view_shift": 2, "wrist_pan": 2}
+AXES = ("light", "tint", "haze", "rotation_deg", "scale", "offset", "view_rotation_deg", "view_zoom", "view_shift",
+        "wrist_zoom", "wrist_pan")
 
 
 @dataclass(frozen=True)
@@ -126,6 +167,11 @@ class SetupRange:
     rotation_deg: Interval = (0.0, 0.0)
     scale: Interval = (1.0, 1.0)
     offset: tuple[Interval, Interval] = ((0.0, 0.0), (0.0, 0.0))
+    view_rotation_deg: Interval = (0.0, 0.0)
+    view_zoom: Interval = (1.0, 1.0)
+    view_shift: tuple[Interval, Interval] = ((0.0, 0.0), (0.0, 0.0))
+    wrist_zoom: Interval = (1.0, 1.0)
+    wrist_pan: tuple[Interval, Interval] = ((0.0, 0.0), (0.0, 0.0))
 
     def __post_init__(self) -> None:
         def interval(v) -> Interval:
@@ -134,19 +180,19 @@ class SetupRange:
                 raise ValueError(f"set-up range {self.name!r}: interval {v!r} has its low end above its high end")
             return lo, hi
 
-        for name in ("light", "haze", "rotation_deg", "scale"):
+        for name in SCALAR_AXES:
             object.__setattr__(self, name, interval(getattr(self, name)))
-        if len(self.tint) != 3 or len(self.offset) != 2:
-            raise ValueError(f"set-up range {self.name!r}: tint needs 3 intervals and offset 2")
-        object.__setattr__(self, "tint", tuple(interval(v) for v in self.tint))
-        object.__setattr__(self, "offset", tuple(interval(v) for v in self.offset))
+        for name, k in VECTOR_AXES.items():
+            if len(getattr(self, name)) != k:
+                raise ValueError(f"set-up range {self.name!r}: {name} needs {k} intervals")
+            object.__setattr__(self, name, tuple(interval(v) for v in getattr(self, name)))
         for end in (0, 1):  # both corners must be valid set-ups
             self._at(lambda iv: iv[end])
 
     def _at(self, pick) -> Setup:
-        return Setup(f"{self.name}", light=pick(self.light), tint=tuple(pick(t) for t in self.tint), haze=pick(self.haze),
-                     rotation_deg=pick(self.rotation_deg), scale=pick(self.scale),
-                     offset=tuple(pick(o) for o in self.offset))
+        values = {name: pick(getattr(self, name)) for name in SCALAR_AXES}
+        values |= {name: tuple(pick(iv) for iv in getattr(self, name)) for name in VECTOR_AXES}
+        return Setup(self.name, **values)
 
     @classmethod
     def from_dict(cls, raw: dict) -> "SetupRange":
@@ -157,7 +203,7 @@ class SetupRange:
 
     def draw(self, rng: np.random.Generator) -> Setup:
         """One set-up of the range (a fixed number of draws, so a seed gives the same one)."""
-        u = iter(rng.uniform(size=10))
+        u = iter(rng.uniform(size=32))
         return self._at(lambda iv: iv[0] + (iv[1] - iv[0]) * next(u))
 
     def outside(self, setup: Setup) -> tuple[str, ...]:
@@ -165,11 +211,34 @@ class SetupRange:
         def out(v, iv):
             return not iv[0] <= v <= iv[1]
 
-        axes = [("light", out(setup.light, self.light)), ("haze", out(setup.haze, self.haze)),
-                ("rotation_deg", out(setup.rotation_deg, self.rotation_deg)), ("scale", out(setup.scale, self.scale)),
-                ("tint", any(out(v, iv) for v, iv in zip(setup.tint, self.tint))),
-                ("offset", any(out(v, iv) for v, iv in zip(setup.offset, self.offset)))]
-        return tuple(name for name, o in axes if o)
+        scalar = [name for name in SCALAR_AXES if out(getattr(setup, name), getattr(self, name))]
+        vector = [name for name in VECTOR_AXES
+                  if any(out(v, iv) for v, iv in zip(getattr(setup, name), getattr(self, name)))]
+        return tuple(n for n in AXES if n in scalar or n in vector)
+
+
+IDENTITY_VIEW = ((1.0, 0.0, -0.0, 1.0), (0.0, 0.0))
+
+
+def view_points(view, points: np.ndarray) -> np.ndarray:
+    """Where points (..., 2) of the default image, (x, y) as fractions, appear under `view`
+    (`Setup.view_map`)."""
+    (a, b, c, d), t = view
+    p = np.asarray(points, dtype=np.float64) - 0.5
+    return np.stack([a * p[..., 0] + b * p[..., 1], c * p[..., 0] + d * p[..., 1]], axis=-1) + 0.5 + np.asarray(t)
+
+
+def view_source(view, size: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """For every pixel of a size × size image under `view`, the default image's pixel it shows:
+    (rows, cols) int arrays and whether that pixel exists (else the camera sees past the render)."""
+    (a, b, c, d), t = view
+    inv = np.linalg.inv(np.array([[a, b], [c, d]]))
+    centres = (np.arange(size) + 0.5) / size
+    x, y = np.meshgrid(centres, centres)  # output pixel centres, x right, y down
+    q = np.stack([x - 0.5 - t[0], y - 0.5 - t[1]], axis=-1) @ inv.T + 0.5
+    cols, rows = np.floor(q[..., 0] * size).astype(np.int64), np.floor(q[..., 1] * size).astype(np.int64)
+    valid = (rows >= 0) & (rows < size) & (cols >= 0) & (cols < size)
+    return np.clip(rows, 0, size - 1), np.clip(cols, 0, size - 1), valid
 
 
 DEFAULT = Setup()
@@ -177,12 +246,15 @@ DEFAULT = Setup()
 # cool, dim light. A cast moves colours toward each other, so it is a mild one (the small-scale
 # trial's stronger cast shifted the blue concept).
 DEPLOYMENT = Setup("deployment", light=0.85, tint=(0.85, 0.95, 1.15), haze=12.0, rotation_deg=25.0, scale=1.0,
-                   offset=(0.15, -0.10))
+                   offset=(0.15, -0.10), view_rotation_deg=8.0, view_zoom=1.08, view_shift=(0.04, -0.03),
+                   wrist_zoom=1.12, wrist_pan=(0.0, 0.8))
 SETUPS: dict[str, Setup] = {s.name: s for s in (DEFAULT, DEPLOYMENT)}
 # The range benchmark v2's generalist is pre-trained over; `deployment` lies outside it on every
 # axis but the scale (tests/test_setup.py).
 TRAINING = SetupRange("training", light=(0.9, 1.1), tint=((0.93, 1.07),) * 3, haze=(0.0, 6.0),
-                      rotation_deg=(-10.0, 10.0), scale=(0.9, 1.1), offset=((-0.05, 0.05),) * 2)
+                      rotation_deg=(-10.0, 10.0), scale=(0.9, 1.1), offset=((-0.05, 0.05),) * 2,
+                      view_rotation_deg=(-4.0, 4.0), view_zoom=(0.96, 1.04), view_shift=((-0.02, 0.02),) * 2,
+                      wrist_zoom=(1.0, 1.05), wrist_pan=((-1.0, 1.0),) * 2)
 SETUP_RANGES: dict[str, SetupRange] = {r.name: r for r in (TRAINING,)}
 
 
