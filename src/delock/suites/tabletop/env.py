@@ -31,7 +31,7 @@ from delock.suites.tabletop.probes import condition_scene
 from delock.suites.tabletop.render import Camera, wrist_half
 from delock.suites.tabletop.scene import GOAL_KINDS, Scene
 from delock.suites.tabletop import palette
-from delock.suites.tabletop.setup import IDENTITY_VIEW, Setup, setup_arrays, view_points, view_source
+from delock.suites.tabletop.setup import IDENTITY_VIEW, Setup, setup_arrays, view_source
 from delock.suites.tabletop.sprites import OBJECT_ID, door_bin
 from delock.suites.tabletop.world import (ALL_KINDS, BODIES, EE_BOUND, FIXTURES, HANDLE_TOL, KIND_CLASSES, SHADOW_OFFSET,
                                            STACK_OFFSET, STACK_TOL)
@@ -130,12 +130,17 @@ class TabletopEnv:
         self._setup = setup_arrays(self.setups)
         self._looks = any(s.changes_appearance for s in self.setups)
         self._moves = any(s.changes_embodiment for s in self.setups)
-        self._views = {}  # camera -> per-row (rows, cols, valid) of the default image each pixel shows
+        # camera -> per row: which pixel of the default images each pixel shows (flat over all rows),
+        # whether it exists, and the map itself (A, t) for the object labels
+        self._views: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = {}
+        size = self.config.image_size
         for cam in self.cameras:
             maps = [s.view_map(cam) for s in self.setups]
             if any(m != IDENTITY_VIEW for m in maps):
-                parts = [_view_source(m, self.config.image_size) for m in maps]
-                self._views[cam] = tuple(np.stack(p) for p in zip(*parts))
+                rows, cols, valid = (np.stack(p) for p in zip(*[_view_source(m, size) for m in maps]))
+                flat = (np.arange(len(maps))[:, None, None] * size + rows) * size + cols
+                a = np.array([m[0] for m in maps], dtype=np.float64).reshape(-1, 2, 2)
+                self._views[cam] = (flat.reshape(-1), valid, a, np.array([m[1] for m in maps], dtype=np.float64))
 
     # -- the robot's frame (each row's set-up; the identity touches nothing) ------------------------
     def to_table(self, robot_xy: np.ndarray) -> np.ndarray:
@@ -159,16 +164,20 @@ class TabletopEnv:
         """`cam`'s images as each row's camera mount sees them (beyond the render: the floor)."""
         if cam not in self._views:
             return frames
-        rows, cols, valid = self._views[cam]
-        out = frames[np.arange(self.num_envs)[:, None, None], rows, cols]
+        flat, valid = self._views[cam][:2]
+        pixels = np.ascontiguousarray(frames).view(palette.PIXEL).reshape(-1)  # one 3-byte value per pixel
+        out = pixels[flat].view(np.uint8).reshape(frames.shape)
         out[~valid] = palette.RGB[palette.idx("floor")]
         return out
 
     def _appearance(self, frames: np.ndarray) -> np.ndarray:
         if not self._looks:
             return frames
-        out = frames.astype(np.float32) * self._setup["gain"][:, None, None, :] + self._setup["haze"][:, None, None, None]
-        return np.clip(np.rint(out), 0, 255).astype(np.uint8)
+        out = np.multiply(frames, self._setup["gain"][:, None, None, :], dtype=np.float32)
+        out += self._setup["haze"][:, None, None, None]
+        np.rint(out, out=out)
+        np.clip(out, 0, 255, out=out)
+        return out.astype(np.uint8)
 
     # -- reset -------------------------------------------------------------------------------------
     def resolve_condition(self, condition: spec.Condition | str | None) -> spec.Condition | None:
@@ -300,8 +309,9 @@ class TabletopEnv:
         out = {}
         for name, cam in self.cameras.items():
             rc = (self.project(name, self.obj_pos) + 0.5) / cam.size
-            if name in self._views:  # where each row's camera mount shows them
-                xy = np.stack([view_points(s.view_map(name), rc[i, :, ::-1]) for i, s in enumerate(self.setups)])
+            if name in self._views:  # where each row's camera mount shows them (`setup.view_points`, per row)
+                a, t = self._views[name][2:]
+                xy = np.einsum("nij,nkj->nki", a, rc[..., ::-1] - 0.5) + 0.5 + t[:, None, :]
                 rc = xy[..., ::-1]
             seen = self.obj_present & np.all((rc >= 0) & (rc < 1), axis=-1)
             points = np.concatenate([rc, self.obj_kind[..., None]], axis=-1).astype(np.float32)
