@@ -170,3 +170,20 @@ def test_pretrain_kind_weight_builds_the_head_and_continues_a_checkpoint_without
     assert json.loads((tmp_path / "k" / "model" / "metadata.json").read_text())["pretrain"]["kind_weight"] == 1.0
     with pytest.raises(ValueError, match="kind_weight"):
         PretrainConfig(kind_weight=-1.0)
+
+
+@pytest.mark.parametrize("recipe", ["delock", "frozen_vis", "sft"])
+def test_a_generalist_with_a_kind_head_post_trains_and_evaluates(tmp_path, recipe):
+    """The head is part of θ_v (anchored, frozen or trained with it) but no loss of post-training
+    reaches it: it comes out as it went in."""
+    from delock.cli import main
+    from delock.pretrain import vocabulary
+
+    torch.manual_seed(0)
+    base = TinyVLA(TinyVLAConfig.preset("debug", words=vocabulary([]), object_kinds=len(KIND_CLASSES)))
+    base.save_pretrained(tmp_path / "gen", metadata={"kind": "generalist", "action_repr": "absolute"})
+    main(["posttrain", "--task", "T6", "--recipe", recipe, "--base", str(tmp_path / "gen"), "--demos", "2",
+          "--steps", "2", "--out", str(tmp_path / "run")])
+    run = TinyVLA.from_pretrained(tmp_path / "run" / "model")
+    torch.testing.assert_close(run.vision.kind_head.weight, base.vision.kind_head.weight)
+    main(["eval", "--run", str(tmp_path / "run"), "--trials", "1", "--split", "validation"])
