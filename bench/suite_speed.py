@@ -5,7 +5,8 @@ Measured (best of `--repeats`, so a shared machine's load spikes do not count):
     expert     scripted-expert rollouts (expert + step + render), whole episodes
     reset      scene sampling + background painting, per environment
     generate   generate_demos("pretrain", ...): episodes/s, frames/s and the dataset's RAM per
-               1,000 episodes
+               1,000 episodes; and the same with every scene in a set-up drawn from the
+               `training` range (camera mounts, light, robot frame), as a ratio to the default
 
     python bench/suite_speed.py [--sizes 1 16 64 256 1024] [--repeats 3] [--episodes 500]
 """
@@ -92,6 +93,10 @@ def main() -> None:
     print(f"generate_demos('pretrain', {args.episodes}): {dt:.1f} s = {args.episodes / dt:.0f} episodes/s, "
           f"{ds.num_frames / dt:,.0f} frames/s; per 1,000 episodes: {ds.num_frames * per_1000:,.0f} frames, "
           f"{ds.nbytes() * per_1000 / 2**20:,.0f} MiB in RAM")
+    t = time.perf_counter()
+    generate_demos("pretrain", args.episodes, seed=0, config=SuiteConfig(pretrain_setups="training"))
+    ranged = time.perf_counter() - t
+    print(f"the same over the 'training' set-up range: {ranged:.1f} s, {ranged / dt:.1f}x the default's time")
 
 
 if __name__ == "__main__":
