@@ -296,10 +296,11 @@ def test_a_moved_camera_shows_the_default_image_turned_zoomed_and_shifted():
     assert (cols[:, 1:] == np.arange(7)[None, :]).all() and not valid[:, 0].any() and valid[:, 1:].all()
     turned = Setup("t", view_rotation_deg=10.0, view_zoom=1.2)
     view = turned.view_map("third_person")
+    a_view, t_view = np.reshape(view[0], (2, 2)), np.asarray(view[1])
     p = np.array([[0.3, 0.6], [0.5, 0.5]])
-    np.testing.assert_allclose(view_points(view, p)[1], [0.5, 0.5])  # the centre stays
+    np.testing.assert_allclose(view_points(a_view, t_view, p)[1], [0.5, 0.5])  # the centre stays
     a = math.radians(10.0)
-    np.testing.assert_allclose(view_points(view, p)[0] - 0.5,
+    np.testing.assert_allclose(view_points(a_view, t_view, p)[0] - 0.5,
                                1.2 * np.array([[math.cos(a), math.sin(a)], [-math.sin(a), math.cos(a)]]) @ (p[0] - 0.5))
     assert turned.view_map("wrist") == IDENTITY_VIEW  # the wrist camera is not turned
     with pytest.raises(ValueError, match="view_rotation_deg"):

@@ -21,7 +21,7 @@ def test_the_interval_covers_the_truth_and_zero_when_there_is_no_difference():
     rng = np.random.default_rng(0)
     noise = {(t, s): rng.choice([-1.0, 0.0, 1.0], size=40) for t in ("T2", "T6") for s in range(3)}
     d = paired_bootstrap(noise)
-    assert d.low < 0 < d.high or d.verdict == "level"
+    assert d.low < 0 < d.high and d.verdict == "level"
     shifted = {k: (rng.random(40) < 0.6).astype(float) - (rng.random(40) < 0.3) for k in noise}
     d = paired_bootstrap(shifted)
     assert d.low < 0.3 < d.high and d.verdict == "A"

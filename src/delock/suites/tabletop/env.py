@@ -31,7 +31,7 @@ from delock.suites.tabletop.probes import condition_scene
 from delock.suites.tabletop.render import Camera, wrist_half
 from delock.suites.tabletop.scene import GOAL_KINDS, Scene
 from delock.suites.tabletop import palette
-from delock.suites.tabletop.setup import IDENTITY_VIEW, Setup, setup_arrays, view_source
+from delock.suites.tabletop.setup import IDENTITY_VIEW, Setup, appearance, setup_arrays, view_points, view_source
 from delock.suites.tabletop.sprites import OBJECT_ID, door_bin
 from delock.suites.tabletop.world import (ALL_KINDS, BODIES, EE_BOUND, FIXTURES, HANDLE_TOL, KIND_CLASSES, SHADOW_OFFSET,
                                            STACK_OFFSET, STACK_TOL)
@@ -173,11 +173,7 @@ class TabletopEnv:
     def _appearance(self, frames: np.ndarray) -> np.ndarray:
         if not self._looks:
             return frames
-        out = np.multiply(frames, self._setup["gain"][:, None, None, :], dtype=np.float32)
-        out += self._setup["haze"][:, None, None, None]
-        np.rint(out, out=out)
-        np.clip(out, 0, 255, out=out)
-        return out.astype(np.uint8)
+        return appearance(frames, self._setup["gain"][:, None, None, :], self._setup["haze"][:, None, None, None])
 
     # -- reset -------------------------------------------------------------------------------------
     def resolve_condition(self, condition: spec.Condition | str | None) -> spec.Condition | None:
@@ -309,10 +305,8 @@ class TabletopEnv:
         out = {}
         for name, cam in self.cameras.items():
             rc = (self.project(name, self.obj_pos) + 0.5) / cam.size
-            if name in self._views:  # where each row's camera mount shows them (`setup.view_points`, per row)
-                a, t = self._views[name][2:]
-                xy = np.einsum("nij,nkj->nki", a, rc[..., ::-1] - 0.5) + 0.5 + t[:, None, :]
-                rc = xy[..., ::-1]
+            if name in self._views:  # where each row's camera mount shows them
+                rc = view_points(*self._views[name][2:], rc[..., ::-1])[..., ::-1]
             seen = self.obj_present & np.all((rc >= 0) & (rc < 1), axis=-1)
             points = np.concatenate([rc, self.obj_kind[..., None]], axis=-1).astype(np.float32)
             points[~seen] = np.nan

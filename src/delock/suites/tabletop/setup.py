@@ -25,6 +25,22 @@ from dataclasses import dataclass
 import numpy as np
 
 
+# Setup's bounds: name -> (low, high, values (0: a scalar), why)
+BOUNDS: dict[str, tuple[float, float, int, str]] = {
+    "light": (0.2, 2.0, 0, ""),
+    "tint": (0.2, 2.0, 3, " (red, green, blue gains)"),
+    "haze": (0.0, 128.0, 0, " (pixel values)"),
+    "rotation_deg": (-90.0, 90.0, 0, ""),
+    "scale": (0.5, 2.0, 0, ""),
+    "offset": (-0.5, 0.5, 2, " (x, y, table units)"),
+    "view_rotation_deg": (-15.0, 15.0, 0, " (further could swap left and right in the image)"),
+    "view_zoom": (0.75, 1.33, 0, ""),
+    "view_shift": (-0.2, 0.2, 2, " (right, down, fractions of the image side)"),
+    "wrist_zoom": (1.0, 1.33, 0, " (the wrist camera renders no more than its view)"),
+    "wrist_pan": (-1.0, 1.0, 2, " (right, down, within the margin its zoom leaves)"),
+}
+
+
 @dataclass(frozen=True)
 class Setup:
     """A deployment's appearance and embodiment (frozen, validated; serialized with every dataset
@@ -54,29 +70,12 @@ class Setup:
             object.__setattr__(self, name, tuple(float(g) for g in getattr(self, name)))
         if not self.name or not isinstance(self.name, str):
             raise ValueError(f"a set-up needs a name, got {self.name!r}")
-        if not 0.2 <= self.light <= 2.0:
-            raise ValueError(f"light must be in [0.2, 2.0], got {self.light!r}")
-        if len(self.tint) != 3 or not all(0.2 <= g <= 2.0 for g in self.tint):
-            raise ValueError(f"tint must be three gains in [0.2, 2.0] (red, green, blue), got {self.tint!r}")
-        if not 0.0 <= self.haze <= 128.0:
-            raise ValueError(f"haze must be in [0, 128] (pixel values), got {self.haze!r}")
-        if not -90.0 <= self.rotation_deg <= 90.0:
-            raise ValueError(f"rotation_deg must be in [-90, 90], got {self.rotation_deg!r}")
-        if not 0.5 <= self.scale <= 2.0:
-            raise ValueError(f"scale must be in [0.5, 2.0], got {self.scale!r}")
-        if len(self.offset) != 2 or not all(abs(o) <= 0.5 for o in self.offset):
-            raise ValueError(f"offset must be (x, y) with each within 0.5 table units, got {self.offset!r}")
-        # a camera turned further could swap what is left and right in its image
-        if not -15.0 <= self.view_rotation_deg <= 15.0:
-            raise ValueError(f"view_rotation_deg must be in [-15, 15], got {self.view_rotation_deg!r}")
-        if not 0.75 <= self.view_zoom <= 1.33:
-            raise ValueError(f"view_zoom must be in [0.75, 1.33], got {self.view_zoom!r}")
-        if len(self.view_shift) != 2 or not all(abs(x) <= 0.2 for x in self.view_shift):
-            raise ValueError(f"view_shift must be (right, down) with each within 0.2 of the image side, got {self.view_shift!r}")
-        if not 1.0 <= self.wrist_zoom <= 1.33:
-            raise ValueError(f"wrist_zoom must be in [1, 1.33] (the wrist camera renders no more than its view), got {self.wrist_zoom!r}")
-        if len(self.wrist_pan) != 2 or not all(abs(x) <= 1.0 for x in self.wrist_pan):
-            raise ValueError(f"wrist_pan must be (right, down) with each in [-1, 1], got {self.wrist_pan!r}")
+        for name, (lo, hi, size, note) in BOUNDS.items():
+            value = getattr(self, name)
+            values = value if size else (value,)
+            if len(values) != (size or 1) or not all(lo <= v <= hi for v in values):
+                what = f"{size} values, each" if size else "a value"
+                raise ValueError(f"{name} must be {what} in [{lo:g}, {hi:g}]{note}, got {value!r}")
 
     @classmethod
     def from_dict(cls, raw: dict) -> "Setup":
@@ -96,9 +95,7 @@ class Setup:
         """uint8 images (..., 3) as this set-up's cameras see them (the same array if unchanged)."""
         if not self.changes_appearance:
             return frames
-        gain = self.light * np.asarray(self.tint, dtype=np.float32)
-        out = frames.astype(np.float32) * gain + np.float32(self.haze)
-        return np.clip(np.rint(out), 0, 255).astype(np.uint8)
+        return appearance(frames, self.light * np.asarray(self.tint, dtype=np.float32), np.float32(self.haze))
 
     # -- embodiment ------------------------------------------------------------------------------
     @property
@@ -220,12 +217,21 @@ class SetupRange:
 IDENTITY_VIEW = ((1.0, 0.0, -0.0, 1.0), (0.0, 0.0))
 
 
-def view_points(view, points: np.ndarray) -> np.ndarray:
-    """Where points (..., 2) of the default image, (x, y) as fractions, appear under `view`
-    (`Setup.view_map`)."""
-    (a, b, c, d), t = view
+def view_points(a: np.ndarray, t: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Where points (..., k, 2) of the default image, (x, y) as fractions, appear under the view
+    A · (p − ½) + ½ + t (`Setup.view_map`; A (..., 2, 2) and t (..., 2): one view, or one per row)."""
     p = np.asarray(points, dtype=np.float64) - 0.5
-    return np.stack([a * p[..., 0] + b * p[..., 1], c * p[..., 0] + d * p[..., 1]], axis=-1) + 0.5 + np.asarray(t)
+    return np.einsum("...ij,...kj->...ki", a, p) + 0.5 + np.asarray(t)[..., None, :]
+
+
+def appearance(frames: np.ndarray, gain: np.ndarray, haze: np.ndarray) -> np.ndarray:
+    """clip(rint(value · gain + haze), 0, 255) of uint8 images (..., 3), in float32; gain and haze
+    broadcast against them (one set-up's, or one per row)."""
+    out = np.multiply(frames, gain, dtype=np.float32)
+    out += haze
+    np.rint(out, out=out)
+    np.clip(out, 0, 255, out=out)
+    return out.astype(np.uint8)
 
 
 def view_source(view, size: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
