@@ -8,11 +8,19 @@ encoder's own grid after the ViT block, and the tokens handed on to the prefix (
 — and an MLP probe (one hidden layer of 256, 1,500 Adam steps) trained on 75% of the objects,
 scored on the rest: the share whose kind it names (chance 0.2).
 
+`place`: how precisely each stage still says *where* an object stands inside the handed-on
+token's cell (the precision a grasp needs: a cup's grasp radius is about half a third-person
+cell): on frames of pre-training demos (both cameras, every visible object), an MLP regression
+from the features of the object's handed-on cell — the stem's and the encoder grid's
+token_merge² fine cells side by side (what the merge reads), the handed-on token — to the
+object's centre within that cell; the held-out mean error in cells (the cell's centre: 0.38).
+
 `fit`: a fresh encoder of the generalist's config (optionally another stem) trained on the kind
 loss alone (`TinyVLA.kind_loss`: which kinds stand in each handed-on token's cell) on pre-training
 demos, then probed: whether the architecture can carry the kinds at all, and how fast.
 
     python experiments/encoder_kinds.py probe --checkpoint src/delock/assets/generalist
+    python experiments/encoder_kinds.py place --checkpoint src/delock/assets/generalist
     python experiments/encoder_kinds.py fit --stem-channels 16 48 --steps 800 --out runs/kinds-16-48
     python experiments/encoder_kinds.py fit --stem-channels 32 96 --steps 800 --out runs/kinds-32-96
 
@@ -104,6 +112,66 @@ def probe(model: TinyVLA, label: str, per_pair: int) -> None:
         print(f"  {stage:18s} {probe_accuracy(x, kinds):.3f}")
 
 
+def place_features(model: TinyVLA, frames: int, seed: int = 5) -> tuple[dict[str, np.ndarray], np.ndarray]:
+    """Per visible object of `frames` random pre-training demo frames (both cameras): features of
+    its handed-on cell at each stage, and its centre's offset from that cell's centre (cells)."""
+    from delock.suites.tabletop.demos import generate_demos
+
+    cfg, vision = model.cfg, model.vision
+    g, m = cfg.grid, cfg.token_merge
+    data = generate_demos("pretrain", max(frames // 20, 50), seed=seed)
+    batch = data.sample_batch(np.random.default_rng(seed), frames)
+    out: dict[str, list] = {"stem": [], "encoder grid": [], "handed-on tokens": []}
+    offsets = []
+    for cam in cfg.cameras:
+        img = torch.from_numpy(batch["images"][cam]).permute(0, 3, 1, 2).float().div(127.5).sub(1.0)
+        with torch.no_grad():
+            stem = vision.stem(img)
+            x = stem.flatten(2).transpose(1, 2) + vision.pos
+            for block in vision.blocks:
+                x = block(x)
+            fine = vision.norm(x).view(len(img), cfg.vision_grid, cfg.vision_grid, -1)
+            handed = vision(img).view(len(img), g, g, -1)
+        stem = stem.permute(0, 2, 3, 1)
+        points = batch["objects"][cam]
+        for i, j in zip(*np.nonzero(~np.isnan(points[..., 0]))):
+            rc = points[i, j, :2] * g
+            r, c = np.minimum(rc.astype(int), g - 1)
+            block = (slice(r * m, (r + 1) * m), slice(c * m, (c + 1) * m))
+            out["stem"].append(stem[i][block].flatten().numpy())
+            out["encoder grid"].append(fine[i][block].flatten().numpy())
+            out["handed-on tokens"].append(handed[i, r, c].numpy())
+            offsets.append(rc - (r, c) - 0.5)
+    return {k: np.stack(v) for k, v in out.items()}, np.array(offsets, dtype=np.float32)
+
+
+def place_error(x: np.ndarray, y: np.ndarray, seed: int = 0) -> float:
+    """Held-out mean Euclidean error of an MLP regression (75/25 split, standardized features)."""
+    torch.manual_seed(seed)
+    X = torch.tensor(x, dtype=torch.float32)
+    X = (X - X.mean(0)) / X.std(0).clamp_min(1e-6)
+    Y = torch.tensor(y)
+    perm = torch.randperm(len(Y), generator=torch.Generator().manual_seed(seed))
+    train, test = perm[: int(0.75 * len(Y))], perm[int(0.75 * len(Y)):]
+    mlp = torch.nn.Sequential(torch.nn.Linear(X.shape[1], 256), torch.nn.ReLU(), torch.nn.Linear(256, 2))
+    opt = torch.optim.Adam(mlp.parameters(), 3e-3, weight_decay=1e-4)
+    for _ in range(1500):
+        opt.zero_grad()
+        (mlp(X[train]) - Y[train]).pow(2).sum(-1).mean().backward()
+        opt.step()
+    with torch.no_grad():
+        return float((mlp(X[test]) - Y[test]).norm(dim=-1).mean())
+
+
+def place(model: TinyVLA, label: str, frames: int) -> None:
+    feats, offsets = place_features(model, frames)
+    centre = float(np.linalg.norm(offsets[int(0.75 * len(offsets)):], axis=-1).mean())
+    print(f"{label}: where an object stands in its handed-on cell, {len(offsets) - int(0.75 * len(offsets))} "
+          f"held-out objects, mean error in cells (the cell's centre: {centre:.3f})")
+    for stage, x in feats.items():
+        print(f"  {stage:18s} {place_error(x, offsets):.3f}")
+
+
 def fit(args) -> TinyVLA:
     from delock.suites.tabletop.demos import generate_demos
 
@@ -136,6 +204,9 @@ def main() -> None:
     p = sub.add_parser("probe")
     p.add_argument("--checkpoint", nargs="+", default=[GENERALIST])
     p.add_argument("--per-pair", type=int, default=160)
+    q = sub.add_parser("place")
+    q.add_argument("--checkpoint", nargs="+", default=[GENERALIST])
+    q.add_argument("--frames", type=int, default=2000)
     f = sub.add_parser("fit")
     f.add_argument("--stem-channels", type=int, nargs="+")
     f.add_argument("--steps", type=int, default=800)
@@ -149,6 +220,9 @@ def main() -> None:
     if args.command == "probe":
         for path in args.checkpoint:
             probe(TinyVLA.from_pretrained(path), path, args.per_pair)
+    elif args.command == "place":
+        for path in args.checkpoint:
+            place(TinyVLA.from_pretrained(path), path, args.frames)
     else:
         probe(fit(args), f"a fresh encoder, stem {args.stem_channels or 'as the generalist'}, {args.steps} steps of the kind loss", args.per_pair)
 

@@ -10,6 +10,9 @@ nothing within twice the radius), never reached, dropped (grasped; the goal neve
     python experiments/grasp_failures.py --checkpoint runs/generalist/model --tasks T4 --trials 50
     python experiments/grasp_failures.py --tasks T4 --trace 5   # also each step of the first 5 failed trials
     python experiments/grasp_failures.py --noise-scale 1        # pi0's sampling instead of the suite's (0)
+    python experiments/grasp_failures.py --below runs/gen/generalize.json --split validation
+                                            # `delock generalize`'s cells under the bar, on its own scenes
+    python experiments/grasp_failures.py --cells "kind:same colour:ball>cup" --split validation
 
 A trace line reads `step:distance` to the goal's object, then `o` hand open, `C` closed, `H` holding it.
 Two more columns: trials whose hand ever closed on nothing (and how many of them still succeeded:
@@ -20,7 +23,9 @@ recoveries), and where the first close landed, the distance from the goal object
 from __future__ import annotations
 
 import argparse
+import json
 from collections import Counter
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -43,7 +48,11 @@ def main() -> None:
     ap.add_argument("--split", default="test")
     ap.add_argument("--trace", type=int, default=0, help="print each step of this many failed trials per condition")
     ap.add_argument("--noise-scale", type=float, default=None, help="the sampler's starting noise scale (default: the suite's)")
+    ap.add_argument("--cells", nargs="+", default=None, help="`delock generalize` cells (by name) instead of tasks")
+    ap.add_argument("--below", default=None, help="a generalize.json: its cells under its bar instead of tasks")
     args = ap.parse_args()
+    if args.cells or args.below:
+        return cells_table(args)
     torch.set_num_threads(1)
     model = TinyVLA.from_pretrained(args.checkpoint)
     action_repr = checkpoint_record(args.checkpoint).action_repr
@@ -60,19 +69,50 @@ def main() -> None:
         for condition in TASKS[task].conditions():
             watch = GraspWatch(trace=args.trace > 0)
             result = run_condition(policy, task, condition, suite, cfg, observer=watch)
-            per_trial = watch.modes([t["success"] for t in result.per_trial])
-            c = Counter(per_trial)
-            ok = np.array([m is None for m in per_trial])
-            nothing = watch.closed_on_nothing
-            hit = watch.first_close[watch.first_close_grasped]
-            landing = " / ".join(f"{q:.3f}" for q in np.quantile(hit, [0.5, 0.9, 1.0])) if hit.size else "—"
-            print(f"| {task} | {condition.name} | {c[None]}/{args.trials} | " + " | ".join(str(c[m]) for m in modes)
-                  + f" | {nothing.sum()} ({(nothing & ok).sum()}) | {landing} |", flush=True)
-            failed = [i for i, m in enumerate(per_trial) if m is not None][: args.trace]
-            for i in failed:
-                steps = [f"{t}:{d[i]:.2f}{'C' if closed[i] else 'o'}{'H' if held[i] else ''}"
-                         for t, (d, closed, held) in enumerate(watch.trace) if not np.isnan(d[i])]
-                print(f"    trial {i} ({per_trial[i]}): " + " ".join(steps))
+            print_row(f"{task} | {condition.name}", watch, [t["success"] for t in result.per_trial], modes, args.trace)
+
+
+def print_row(label: str, watch: GraspWatch, successes, modes, trace: int) -> None:
+    per_trial = watch.modes(successes)
+    c = Counter(per_trial)
+    ok = np.array([m is None for m in per_trial])
+    nothing = watch.closed_on_nothing
+    hit = watch.first_close[watch.first_close_grasped]
+    landing = " / ".join(f"{q:.3f}" for q in np.quantile(hit, [0.5, 0.9, 1.0])) if hit.size else "—"
+    print(f"| {label} | {c[None]}/{len(per_trial)} | " + " | ".join(str(c[m]) for m in modes)
+          + f" | {nothing.sum()} ({(nothing & ok).sum()}) | {landing} |", flush=True)
+    failed = [i for i, m in enumerate(per_trial) if m is not None][:trace]
+    for i in failed:
+        steps = [f"{t}:{d[i]:.2f}{'C' if closed[i] else 'o'}{'H' if held[i] else ''}"
+                 for t, (d, closed, held) in enumerate(watch.trace) if not np.isnan(d[i])]
+        print(f"    trial {i} ({per_trial[i]}): " + " ".join(steps))
+
+
+def cells_table(args) -> None:
+    """The same table over `delock generalize` cells: each cell's trials, on its own scenes and seeds,
+    as one rollout (the successes equal generalize's at the same trials and split)."""
+    from delock.generalize import checkpoint_policy, evaluate_cells
+    from delock.suites.tabletop.generalize import cells
+
+    names = list(args.cells or [])
+    if args.below:
+        report = json.loads(Path(args.below).read_text())
+        names += [c["cell"] for c in report["cells"] if c["rate"] < report["bar"]]
+    by_name = {c.name: c for c in cells()}
+    unknown = [n for n in names if n not in by_name]
+    if unknown:
+        raise SystemExit(f"unknown cells {unknown}")
+    cfg = EvalConfig(trials=1, noise_scale=args.noise_scale)
+    policy, suite = checkpoint_policy(Path(args.checkpoint), cfg)
+    modes = [m for m in FAILURE_MODES if m != "door"]
+    print(f"checkpoint {args.checkpoint}, {args.trials} {args.split} trials per cell\n")
+    print("| cell | success | " + " | ".join(modes) + " | closed on nothing (recovered) | first close on the goal: median / p90 / max |")
+    print("|---|---|" + "---|" * (len(modes) + 2))
+    for name in names:
+        watch = GraspWatch(trace=args.trace > 0)
+        (result,) = evaluate_cells(policy, [by_name[name]], args.trials, suite, cfg, batch=args.trials,
+                                   split=args.split, observer=watch)
+        print_row(f"`{name}`", watch, list(result.per_trial), modes, args.trace)
 
 
 if __name__ == "__main__":

@@ -91,8 +91,11 @@ def test_a_checkpoint_that_confuses_two_colours_is_reported_as_such(tmp_path):
     acted = {}
     for name, path in (("shipped", None), ("confused", ckpt)):
         policy, suite = checkpoint_policy(path, EvalConfig(trials=1))
-        results = evaluate_cells(policy, pair, 8, suite, EvalConfig(trials=1))
+        calls = []
+        results = evaluate_cells(policy, pair, 8, suite, EvalConfig(trials=1), observer=lambda env, live: calls.append(live.sum()))
         acted[name] = {r.cell.instructed: r.acted_on for r in results}
+        assert calls[0] == 16 and len(calls) > 1  # the observer sees the reset and every step
+        assert all(len(r.per_trial) == 8 and sum(r.per_trial) == r.successes for r in results)
         matrix = confusion(results)
         if name == "confused":
             row = matrix["counts"][matrix["rows"].index("red")]

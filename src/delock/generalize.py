@@ -45,6 +45,7 @@ class GeneralizeConfig:
     threads: int = 1
     noise_scale: float | None = None   # None: the suite's (`EvalConfig`)
     execute_steps: int = 5
+    flow_steps: int = 10               # Euler steps per chunk (`EvalConfig`)
 
     def __post_init__(self) -> None:
         if self.trials < 1 or self.batch < 1:
@@ -62,6 +63,7 @@ class CellResult:
     successes: int
     trials: int
     acted_on: dict[str, int]
+    per_trial: tuple[bool, ...] = ()  # each trial's success, in trial order (not kept in the JSON)
 
     @property
     def rate(self) -> float:
@@ -76,22 +78,23 @@ class CellResult:
 
 
 def evaluate_cells(policy, cell_list: list[Cell], trials: int, suite_config, cfg: EvalConfig,
-                   batch: int = 256, split: str = "test") -> list[CellResult]:
-    """`trials` episodes of every cell, rolled out `batch` at a time in one vectorized env."""
+                   batch: int = 256, split: str = "test", observer=None) -> list[CellResult]:
+    """`trials` episodes of every cell, rolled out `batch` at a time in one vectorized env;
+    `observer` (an `evaluate.RolloutObserver`) sees each batch's rollout."""
     from delock.suites.tabletop.env import TabletopEnv
 
     jobs = [(c, t) for c in cell_list for t in range(trials)]
-    success: dict[str, int] = Counter()
+    success: dict[str, list[bool]] = defaultdict(list)
     acted: dict[str, Counter] = defaultdict(Counter)
     for start in range(0, len(jobs), batch):
         part = jobs[start:start + batch]
         env = TabletopEnv("pretrain", len(part), suite_config)
         obs = env.reset_to([cell_scene(c, scene_rng(c, t, split)) for c, t in part], seeds=list(range(start, start + len(part))))
-        out = roll_out(policy, env, obs, cfg)
+        out = roll_out(policy, env, obs, cfg, observer=observer)
         for (c, _), ok, what in zip(part, out.success, out.acted_on):
-            success[c.name] += int(ok)
+            success[c.name].append(bool(ok))
             acted[c.name][what or NOTHING] += 1
-    return [CellResult(c, success[c.name], trials, dict(acted[c.name])) for c in cell_list]
+    return [CellResult(c, sum(success[c.name]), trials, dict(acted[c.name]), tuple(success[c.name])) for c in cell_list]
 
 
 def confusion(results: list[CellResult]) -> dict:
@@ -204,13 +207,13 @@ def checkpoint_policy(checkpoint: Path | None, eval_cfg: EvalConfig):
 
 def run(cfg: GeneralizeConfig) -> dict:
     torch.set_num_threads(cfg.threads)
-    eval_cfg = EvalConfig(trials=1, noise_scale=cfg.noise_scale, execute_steps=cfg.execute_steps)
+    eval_cfg = EvalConfig(trials=1, noise_scale=cfg.noise_scale, execute_steps=cfg.execute_steps, flow_steps=cfg.flow_steps)
     policy, suite = checkpoint_policy(cfg.checkpoint, eval_cfg)
     out = Path(cfg.out)
     (out / "parts").mkdir(parents=True, exist_ok=True)
     label = str(cfg.checkpoint) if cfg.checkpoint else "delock/assets/generalist (shipped)"
     identity = {"checkpoint": label, "trials": cfg.trials, "split": cfg.split, "noise_scale": eval_cfg.noise_scale_for(TABLETOP.name),
-                "execute_steps": cfg.execute_steps}
+                "execute_steps": cfg.execute_steps, "flow_steps": cfg.flow_steps}
     parts: dict[str, list[CellResult]] = {}
     for attr in cfg.attributes:
         part_path = out / "parts" / f"{attr}.json"
