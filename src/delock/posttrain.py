@@ -30,7 +30,7 @@ from delock.train import TrainConfig, plot_loss_curve, train
 
 # Post-training defaults: the benchmark's heavy post-training (lr near the pre-training one,
 # many epochs over 100 demos). From experiments/calibrate_posttrain.py: lock-in is complete from 250 steps;
-# SFT reaches >= 90% on the trained prompt only on T6 (T2 80-85%, T7 55-70%; docs/results.md).
+# SFT reaches >= 90% on the trained prompt only on T6 (T2 80-85%, T7 55-70%; docs/history.md, v1's "Calibrating the step count").
 POSTTRAIN_STEPS = 1000
 POSTTRAIN_LR = 1e-3
 # The vision anchor's λ that the benchmark chose on validation seeds for the shipped generalist at
