@@ -13,6 +13,8 @@ Writes <out>/calibration.json and prints the table; each SFT run is kept under <
 
     python experiments/setup_calibration.py --base src/delock/assets/generalist --setup deployment --out runs/calib-v6
     python experiments/setup_calibration.py --base runs/v8-stage2/model --tasks T2 T6 --out runs/calib-v8
+    python experiments/setup_calibration.py --base runs/v8-stage2/model --override wrist_zoom=1.25 rotation_deg=35 \
+        --zero-shot-only --out runs/calib-v8-try   # a candidate change of the set-up, check 1 only
 
 Used by docs/model_card.md's calibration table (benchmark v2) and docs/suite.md, "Set-ups".
 """
@@ -20,6 +22,7 @@ Used by docs/model_card.md's calibration table (benchmark v2) and docs/suite.md,
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 from pathlib import Path
 
@@ -30,14 +33,38 @@ from delock.posttrain import PosttrainConfig
 from delock.posttrain import run as posttrain
 from delock.run import has_record
 from delock.suites.spec import TASKS
+from delock.suites.tabletop.setup import Setup, get_setup
 
 TARGETS = {"zero_shot_trained_at_most": 0.40, "default_quality_at_least": 0.85, "sft_trained_at_least": 0.90}
 
 
-def calibrate(base: Path, setup: str, tasks: list[str], out: Path, trials: int, demos: int) -> dict:
+def with_overrides(name: str, overrides: list[str]) -> str | dict:
+    """The named set-up, or (with `field=value` overrides; tuples as `a,b,c`) its fields changed:
+    a candidate to screen before it is declared in `SETUPS`."""
+    if not overrides:
+        return name
+    fields = dataclasses.asdict(get_setup(name))
+    for item in overrides:
+        key, _, value = item.partition("=")
+        if key not in fields or key == "name" or not value:
+            raise SystemExit(f"--override wants field=value with a Setup field, got {item!r}")
+        parts = [float(v) for v in value.split(",")]
+        fields[key] = tuple(parts) if isinstance(fields[key], (tuple, list)) else parts[0]
+    fields["name"] = f"{name}+" + "+".join(overrides)
+    Setup(**fields)  # validated before any compute
+    return fields
+
+
+def calibrate(base: Path, setup: str | dict, tasks: list[str], out: Path, trials: int, demos: int,
+              zero_shot_only: bool = False) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     zero = quality(QualityConfig(checkpoint=base, trials=trials, split="validation", setup=setup,
                                  out=out / "quality-setup.json"))
+    if zero_shot_only:
+        rows = [{"task": r.task, "condition": r.condition, "successes": r.successes, "trials": r.trials} for r in zero]
+        result = {"base": str(base), "setup": setup, "trials": trials, "zero_shot": rows}
+        atomic_write_json(out / "zero_shot.json", result)
+        return result
     default = quality(QualityConfig(checkpoint=base, trials=trials, split="validation", out=out / "quality-default.json"))
     sft = {}
     for task in tasks:
@@ -71,8 +98,17 @@ def main() -> None:
     parser.add_argument("--trials", type=int, default=20)
     parser.add_argument("--demos", type=int, default=100)
     parser.add_argument("--out", type=Path, required=True)
+    parser.add_argument("--override", nargs="*", default=[], help="field=value changes to --setup (tuples: a,b,c)")
+    parser.add_argument("--zero-shot-only", action="store_true", help="check 1 only (screening a candidate set-up)")
     args = parser.parse_args()
-    result = calibrate(args.base, args.setup, args.tasks, args.out, args.trials, args.demos)
+    setup = with_overrides(args.setup, args.override)
+    result = calibrate(args.base, setup, args.tasks, args.out, args.trials, args.demos, args.zero_shot_only)
+    if args.zero_shot_only:
+        print(f"\n| task | condition | generalist in {setup if isinstance(setup, str) else setup['name']} |")
+        print("|---|---|---|")
+        for r in result["zero_shot"]:
+            print(f"| {r['task']} | {r['condition']} | {r['successes']}/{r['trials']} |")
+        return
     print(f"\n| task | generalist in {args.setup}: trained | novel | SFT on {args.demos} {args.setup} demos: trained |")
     print("|---|---|---|---|")
     for r in result["tasks"]:
