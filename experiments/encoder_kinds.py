@@ -13,7 +13,8 @@ token's cell (the precision a grasp needs: a cup's grasp radius is about half a 
 cell): on frames of pre-training demos (both cameras, every visible object), an MLP regression
 from the features of the object's handed-on cell — the stem's and the encoder grid's
 token_merge² fine cells side by side (what the merge reads), the handed-on token — to the
-object's centre within that cell; the held-out mean error in cells (the cell's centre: 0.38).
+object's centre within that cell; the held-out mean error in cells, beside the error of
+naming the cell's centre for every object.
 
 `fit`: a fresh encoder of the generalist's config (optionally another stem) trained on the kind
 loss alone (`TinyVLA.kind_loss`: which kinds stand in each handed-on token's cell) on pre-training

@@ -51,9 +51,9 @@ def main() -> None:
     ap.add_argument("--cells", nargs="+", default=None, help="`delock generalize` cells (by name) instead of tasks")
     ap.add_argument("--below", default=None, help="a generalize.json: its cells under its bar instead of tasks")
     args = ap.parse_args()
+    torch.set_num_threads(1)
     if args.cells or args.below:
         return cells_table(args)
-    torch.set_num_threads(1)
     model = TinyVLA.from_pretrained(args.checkpoint)
     action_repr = checkpoint_record(args.checkpoint).action_repr
     cfg = EvalConfig(trials=args.trials, split=args.split, noise_scale=args.noise_scale)
