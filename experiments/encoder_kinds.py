@@ -12,7 +12,8 @@ scored on the rest: the share whose kind it names (chance 0.2).
 token's cell (the precision a grasp needs: a cup's grasp radius is about half a third-person
 cell): on frames of pre-training demos (both cameras, every visible object), an MLP regression
 from the features of the object's handed-on cell — the stem's and the encoder grid's
-token_merge² fine cells side by side (what the merge reads), the handed-on token — to the
+token_merge² fine cells side by side (what the merge reads), the handed-on token, the same
+token after the prefix transformer (what the action expert attends to) — to the
 object's centre within that cell; the held-out mean error in cells, beside the error of
 naming the cell's centre for every object.
 
@@ -122,9 +123,13 @@ def place_features(model: TinyVLA, frames: int, seed: int = 5) -> tuple[dict[str
     g, m = cfg.grid, cfg.token_merge
     data = generate_demos("pretrain", max(frames // 20, 50), seed=seed)
     batch = data.sample_batch(np.random.default_rng(seed), frames)
-    out: dict[str, list] = {"stem": [], "encoder grid": [], "handed-on tokens": []}
+    out: dict[str, list] = {"stem": [], "encoder grid": [], "handed-on tokens": [], "prefix output": []}
     offsets = []
-    for cam in cfg.cameras:
+    obs = observation_from_numpy(batch)
+    with torch.no_grad():  # the image tokens after the prefix transformer (what the action expert reads)
+        tokens, _, _ = model.prefix_tokens(model.encode_images(obs), batch["prompts"], obs.state)
+    for k, cam in enumerate(cfg.cameras):
+        after = tokens[:, k * g * g:(k + 1) * g * g].reshape(len(tokens), g, g, -1)
         img = torch.from_numpy(batch["images"][cam]).permute(0, 3, 1, 2).float().div(127.5).sub(1.0)
         with torch.no_grad():
             stem = vision.stem(img)
@@ -142,6 +147,7 @@ def place_features(model: TinyVLA, frames: int, seed: int = 5) -> tuple[dict[str
             out["stem"].append(stem[i][block].flatten().numpy())
             out["encoder grid"].append(fine[i][block].flatten().numpy())
             out["handed-on tokens"].append(handed[i, r, c].numpy())
+            out["prefix output"].append(after[i, r, c].numpy())
             offsets.append(rc - (r, c) - 0.5)
     return {k: np.stack(v) for k, v in out.items()}, np.array(offsets, dtype=np.float32)
 
