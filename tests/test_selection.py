@@ -41,3 +41,16 @@ def test_the_merge_is_the_base_at_zero_and_the_fine_tune_at_one():
 def test_each_recipe_says_what_it_tunes(name, tunes):
     recipe = get_recipe(name)
     assert bool(recipe.cpg) == (tunes == "w") and bool(recipe.merge_alphas) == (tunes == "alpha")
+
+
+def test_every_tuned_recipe_gets_the_same_validation_budget():
+    """RETAIN's α grid has as many candidates as the CPG recipes' w grid, and reaches past the
+    value the last benchmark picked at its old edge (0.25) on both sides of the middle."""
+    from delock.recipes import RECIPES
+    from delock.reproduce import ReproduceConfig
+
+    budget = len(ReproduceConfig.guidance_scales)
+    for recipe in RECIPES.values():
+        if recipe.merge_alphas:
+            assert len(recipe.merge_alphas) == budget, recipe.name
+            assert min(recipe.merge_alphas) <= 0.1 and max(recipe.merge_alphas) >= 0.9, recipe.name

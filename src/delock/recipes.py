@@ -67,8 +67,10 @@ RECIPES: dict[str, Recipe] = {r.name: r for r in (
            vision="anchored", adapter="lora", cpg=False),
     Recipe("delock", "DeLock: LoRA, anchored vision (λ‖θ_v − θ_v_pre‖²), CPG with τ⁻ = trained prompt",
            vision="anchored", adapter="lora", cpg=True),
+    # α's grid: as many candidates as the CPG recipes' w (the same validation budget), reaching 0.1 and
+    # 0.9 because the v6 benchmark picked its old edge, 0.25, on every task (docs/results.md).
     Recipe("retain", "RETAIN: full fine-tune, then weight interpolation with the pre-trained model",
-           vision="train", adapter="full", cpg=False, merge_alphas=(0.25, 0.5, 0.75)),
+           vision="train", adapter="full", cpg=False, merge_alphas=(0.1, 0.25, 0.5, 0.75, 0.9)),
     Recipe("generalist_reference", "large-data reference: full fine-tune on broad data covering every prompt of the scene",
            vision="train", adapter="full", cpg=False, broad_data=True),
     Recipe("spatial_forcing", "Spatial Forcing: full fine-tune + alignment of middle prefix image tokens to a spatial teacher",
