@@ -89,22 +89,29 @@ def features(model: TinyVLA, scenes) -> tuple[dict[str, np.ndarray], np.ndarray]
     return {k: np.stack(v) for k, v in out.items()}, np.array(kinds)
 
 
-def probe_accuracy(x: np.ndarray, y: np.ndarray, seed: int = 0) -> float:
-    """Held-out accuracy of an MLP probe (75/25 split, standardized features)."""
+def held_out_fit(x: np.ndarray, y: np.ndarray, outputs: int, loss, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
+    """An MLP (one hidden layer of 256, 1,500 Adam steps) on standardized features, fitted on a
+    random 75% of the rows: its outputs and the targets on the other 25%."""
     torch.manual_seed(seed)
     X = torch.tensor(x, dtype=torch.float32)
     X = (X - X.mean(0)) / X.std(0).clamp_min(1e-6)
     Y = torch.tensor(y)
     perm = torch.randperm(len(Y), generator=torch.Generator().manual_seed(seed))
     train, test = perm[: int(0.75 * len(Y))], perm[int(0.75 * len(Y)):]
-    mlp = torch.nn.Sequential(torch.nn.Linear(X.shape[1], 256), torch.nn.ReLU(), torch.nn.Linear(256, len(COLOURABLE)))
+    mlp = torch.nn.Sequential(torch.nn.Linear(X.shape[1], 256), torch.nn.ReLU(), torch.nn.Linear(256, outputs))
     opt = torch.optim.Adam(mlp.parameters(), 3e-3, weight_decay=1e-4)
     for _ in range(1500):
         opt.zero_grad()
-        torch.nn.functional.cross_entropy(mlp(X[train]), Y[train]).backward()
+        loss(mlp(X[train]), Y[train]).backward()
         opt.step()
     with torch.no_grad():
-        return float((mlp(X[test]).argmax(1) == Y[test]).float().mean())
+        return mlp(X[test]), Y[test]
+
+
+def probe_accuracy(x: np.ndarray, y: np.ndarray, seed: int = 0) -> float:
+    """Held-out accuracy of an MLP probe naming the kind."""
+    out, target = held_out_fit(x, y, len(COLOURABLE), torch.nn.functional.cross_entropy, seed)
+    return float((out.argmax(1) == target).float().mean())
 
 
 def probe(model: TinyVLA, label: str, per_pair: int) -> None:
@@ -152,31 +159,21 @@ def place_features(model: TinyVLA, frames: int, seed: int = 5) -> tuple[dict[str
     return {k: np.stack(v) for k, v in out.items()}, np.array(offsets, dtype=np.float32)
 
 
-def place_error(x: np.ndarray, y: np.ndarray, seed: int = 0) -> float:
-    """Held-out mean Euclidean error of an MLP regression (75/25 split, standardized features)."""
-    torch.manual_seed(seed)
-    X = torch.tensor(x, dtype=torch.float32)
-    X = (X - X.mean(0)) / X.std(0).clamp_min(1e-6)
-    Y = torch.tensor(y)
-    perm = torch.randperm(len(Y), generator=torch.Generator().manual_seed(seed))
-    train, test = perm[: int(0.75 * len(Y))], perm[int(0.75 * len(Y)):]
-    mlp = torch.nn.Sequential(torch.nn.Linear(X.shape[1], 256), torch.nn.ReLU(), torch.nn.Linear(256, 2))
-    opt = torch.optim.Adam(mlp.parameters(), 3e-3, weight_decay=1e-4)
-    for _ in range(1500):
-        opt.zero_grad()
-        (mlp(X[train]) - Y[train]).pow(2).sum(-1).mean().backward()
-        opt.step()
-    with torch.no_grad():
-        return float((mlp(X[test]) - Y[test]).norm(dim=-1).mean())
+def place_error(x: np.ndarray, y: np.ndarray, seed: int = 0) -> tuple[float, float]:
+    """Held-out mean Euclidean error of an MLP regression of the offsets, and that of naming the
+    cell's centre (offset 0) on the same rows."""
+    out, target = held_out_fit(x, y, 2, lambda p, t: (p - t).pow(2).sum(-1).mean(), seed)
+    return float((out - target).norm(dim=-1).mean()), float(target.norm(dim=-1).mean())
 
 
 def place(model: TinyVLA, label: str, frames: int) -> None:
     feats, offsets = place_features(model, frames)
-    centre = float(np.linalg.norm(offsets[int(0.75 * len(offsets)):], axis=-1).mean())
+    errors = {stage: place_error(x, offsets) for stage, x in feats.items()}
+    centre = next(iter(errors.values()))[1]  # one split for every stage
     print(f"{label}: where an object stands in its handed-on cell, {len(offsets) - int(0.75 * len(offsets))} "
           f"held-out objects, mean error in cells (the cell's centre: {centre:.3f})")
-    for stage, x in feats.items():
-        print(f"  {stage:18s} {place_error(x, offsets):.3f}")
+    for stage, (err, _) in errors.items():
+        print(f"  {stage:18s} {err:.3f}")
 
 
 def fit(args) -> TinyVLA:
