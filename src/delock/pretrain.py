@@ -45,7 +45,8 @@ from delock.train import TrainConfig, plot_loss_curve, train
 # The suite-specific options of PretrainConfig and their defaults (a suite that does not list an
 # option in its `pretrain_options` refuses a value other than the default).
 SUITE_OPTION_DEFAULTS = {"instructions_per_scene": 1, "recovery_share": 0.0, "grip_timing": "arrive",
-                         "contrast_share": 0.0, "hold_out": False, "broad_mix": "base", "setup_range": None}
+                         "contrast_share": 0.0, "hold_out": False, "broad_mix": "base", "setup_range": None,
+                         "contrast_focus": None, "contrast_focus_share": 0.5}
 
 
 @dataclass(frozen=True)
@@ -76,9 +77,13 @@ class PretrainConfig:
     recovery_share: float = 0.0    # tabletop: share of episodes with one executed gripper slip and its recovery
     grip_timing: Literal["arrive", "settle"] = "arrive"  # tabletop: the expert grips on landing, or a step later
     # tabletop: share of the broad scenes drawn from the grammar's contrast cells (`delock generalize`'s kinds of
-    # scene, held-out cells excluded), and whether scenes showing a held-out composition are drawn again
+    # scene, held-out cells excluded)
     contrast_share: float = 0.0
-    hold_out: bool = False
+    hold_out: bool = False         # tabletop: scenes showing a held-out composition are drawn again
+    # tabletop: a `delock generalize` report (generalize.json); a share `contrast_focus_share` of the contrast
+    # scenes draws its training cells by their misses (held-out cells never; model card "Look-alikes")
+    contrast_focus: Path | None = None
+    contrast_focus_share: float = 0.5
     broad_mix: str = "base"        # tabletop: how the broad scenes are drawn (suites.tabletop.pretrain.BROAD_MIXES)
     # tabletop: each scene in a set-up drawn from this range (suites.tabletop.setup.SETUP_RANGES; None: the default set-up)
     setup_range: str | None = None
@@ -118,6 +123,12 @@ class PretrainConfig:
             raise ValueError(f"recovery_share must be in [0, 1], got {self.recovery_share}")
         if not 0.0 <= self.contrast_share <= 1.0:
             raise ValueError(f"contrast_share must be in [0, 1], got {self.contrast_share}")
+        if not 0.0 < self.contrast_focus_share <= 1.0:
+            raise ValueError(f"contrast_focus_share must be in (0, 1], got {self.contrast_focus_share}")
+        if self.contrast_focus is not None and not Path(self.contrast_focus).is_file():
+            raise ValueError(f"--contrast-focus {self.contrast_focus}: no such file")
+        if self.contrast_focus is not None and not self.contrast_share > 0:
+            raise ValueError("--contrast-focus needs contrast scenes: give --contrast-share > 0")
         unsupported = [k for k, default in SUITE_OPTION_DEFAULTS.items()
                        if k not in suite.pretrain_options and getattr(self, k) != default]
         if unsupported:

@@ -2,7 +2,11 @@
 
 from __future__ import annotations
 
+import json
+from collections.abc import Mapping
 from dataclasses import dataclass, field
+from os import PathLike
+from pathlib import Path
 from typing import Literal
 
 from delock.suites.tabletop.setup import Setup, SetupRange, get_setup_range
@@ -43,6 +47,10 @@ class SuiteConfig:
         composition (`generalize.HELD_OUT`), so `delock generalize` tests them unseen.
     pretrain_mix: how the broad scenes are drawn, a name of `pretrain.BROAD_MIXES` ("base": as
         every generalist up to v6 saw them).
+    pretrain_focus: contrast cells drawn more often, (cell name, weight) pairs, or the path of a
+        `delock generalize` report whose training cells then weigh their misses
+        (`generalize.focus_weights`); () for none. A share `pretrain_focus_share` of the contrast
+        scenes picks a focus cell by its weight, the rest are drawn as `pretrain_mix` says.
     setup: the deployment's appearance and embodiment (`setup.Setup`; a dict as `asdict` wrote
         it is read back); the default is the identity.
     pretrain_setups: a range of set-ups (`setup.SetupRange`, or a name of `setup.SETUP_RANGES`)
@@ -63,6 +71,8 @@ class SuiteConfig:
     pretrain_contrast: float = 0.0
     pretrain_hold_out: bool = False
     pretrain_mix: str = "base"
+    pretrain_focus: tuple[tuple[str, float], ...] = ()
+    pretrain_focus_share: float = 0.5
     setup: Setup = field(default_factory=Setup)
     pretrain_setups: SetupRange | None = None
 
@@ -100,5 +110,31 @@ class SuiteConfig:
         broad_mix(self.pretrain_mix)  # raises on an unknown name
         if not 0.0 <= self.pretrain_contrast <= 1.0:
             raise ValueError(f"pretrain_contrast must be in [0, 1], got {self.pretrain_contrast!r}")
+        self._resolve_focus()
         if self.grip_timing not in GRIP_TIMINGS:
             raise ValueError(f"grip_timing must be one of {GRIP_TIMINGS}, got {self.grip_timing!r}")
+
+    def _resolve_focus(self) -> None:
+        from delock.suites.tabletop.generalize import check_focus, focus_weights
+
+        focus = self.pretrain_focus
+        if focus is None:
+            focus = ()
+        elif isinstance(focus, (str, PathLike)):
+            path = Path(focus)
+            try:
+                report = json.loads(path.read_text())
+            except (OSError, json.JSONDecodeError) as err:
+                raise ValueError(f"pretrain_focus: cannot read the generalize report {path}: {err}") from err
+            focus = focus_weights(report)
+        elif isinstance(focus, Mapping):
+            focus = tuple(sorted((str(k), float(v)) for k, v in focus.items()))
+        else:
+            focus = tuple((str(n), float(w)) for n, w in focus)
+        if focus:
+            check_focus(focus)
+        object.__setattr__(self, "pretrain_focus", focus)
+        if not 0.0 < self.pretrain_focus_share <= 1.0:
+            raise ValueError(f"pretrain_focus_share must be in (0, 1], got {self.pretrain_focus_share!r}")
+        if focus and not self.pretrain_contrast > 0:
+            raise ValueError("a contrast focus needs contrast scenes: pretrain_contrast is 0")

@@ -112,9 +112,52 @@ def _training_pool() -> tuple[tuple[Cell, ...], dict[str, tuple[Cell, ...]]]:
     return pool, {a: tuple(c for c in pool if c.attribute == a) for a in ATTRIBUTES}
 
 
-def draw_training_cell(rng: np.random.Generator, weights: Mapping[str, float] | None = None) -> Cell:
+def focus_weights(report: Mapping) -> tuple[tuple[str, float], ...]:
+    """Contrast-cell weights from a `delock generalize` report (its JSON, read): each training cell
+    by its misses (trials − successes). Held-out cells (and those whose mirror is held out) are no
+    training cells and get none, so a focus never shows a held-out composition."""
+    rows = report.get("cells") if isinstance(report, Mapping) else None
+    if not isinstance(rows, list):
+        raise ValueError("not a `delock generalize` report: no list of cells")
+    pool = {c.name for c in _training_pool()[0]}
+    known = {c.name for c in cells()}
+    weights: dict[str, float] = {}
+    for row in rows:
+        name = row.get("cell")
+        if name not in known:
+            raise ValueError(f"the report names cell {name!r}, which this grammar does not build")
+        misses = int(row["trials"]) - int(row["successes"])
+        if name in pool and misses > 0:
+            weights[name] = weights.get(name, 0.0) + float(misses)
+    if not weights:
+        raise ValueError("the report has no training cell with a miss: nothing to focus on")
+    return tuple(sorted(weights.items()))
+
+
+def check_focus(focus: tuple[tuple[str, float], ...]) -> None:
+    pool = {c.name for c in _training_pool()[0]}
+    bad = [n for n, _ in focus if n not in pool]
+    if bad:
+        raise ValueError(f"focus cells {bad[:5]} are not training cells (unknown, or held out)")
+    if any(not w >= 0 for _, w in focus) or not sum(w for _, w in focus) > 0:
+        raise ValueError("focus weights must be non-negative with a positive sum")
+
+
+@lru_cache(maxsize=8)
+def _focus_table(focus: tuple[tuple[str, float], ...]) -> tuple[tuple[Cell, ...], np.ndarray]:
+    by_name = {c.name: c for c in _training_pool()[0]}
+    p = np.array([w for _, w in focus], dtype=float)
+    return tuple(by_name[n] for n, _ in focus), p / p.sum()
+
+
+def draw_training_cell(rng: np.random.Generator, weights: Mapping[str, float] | None = None,
+                       focus: tuple[tuple[str, float], ...] = (), focus_share: float = 0.0) -> Cell:
     """A random training cell: uniform over all of them, or, with `weights`, an attribute by its
-    weight and then a cell uniformly within it."""
+    weight and then a cell uniformly within it. With a `focus` (cell name, weight pairs:
+    `focus_weights`), a share `focus_share` of the draws picks a focus cell by its weight instead."""
+    if focus and rng.random() < focus_share:  # no draw without a focus: earlier data stay as they were
+        chosen, p = _focus_table(focus)
+        return chosen[int(rng.choice(len(chosen), p=p))]
     pool, by_attribute = _training_pool()
     if weights is None:
         return pool[int(rng.integers(len(pool)))]
@@ -124,12 +167,13 @@ def draw_training_cell(rng: np.random.Generator, weights: Mapping[str, float] | 
     return group[int(rng.integers(len(group)))]
 
 
-def contrast_scene(rng: np.random.Generator, variant: int = 0, weights: Mapping[str, float] | None = None) -> Scene:
+def contrast_scene(rng: np.random.Generator, variant: int = 0, weights: Mapping[str, float] | None = None,
+                   focus: tuple[tuple[str, float], ...] = (), focus_share: float = 0.0) -> Scene:
     """A pre-training scene of a random training cell (`draw_training_cell`); odd variants instruct
     the look-alike instead (its mirror cell draws the same layout: a contrast pair, only the words
     tell the two apart)."""
     for _ in range(100):  # a kind or distractor cell may draw a held-out kind × colour: draw again
-        cell = draw_training_cell(rng, weights)
+        cell = draw_training_cell(rng, weights, focus, focus_share)
         scene = cell_scene(mirror(cell) if variant % 2 else cell, rng)
         if not shows_held_out(scene):  # the mirror has the same things, so both variants agree
             return replace(scene, family="contrast")

@@ -216,28 +216,31 @@ FAMILIES = {
 
 
 def pretrain_scene(rng: np.random.Generator, task_mix: float, variant: int = 0, contrast: float = 0.0,
-                   hold_out: bool = False, mix: BroadMix = BASE_MIX) -> Scene:
+                   hold_out: bool = False, mix: BroadMix = BASE_MIX, focus: tuple[tuple[str, float], ...] = (),
+                   focus_share: float = 0.0) -> Scene:
     """One pre-training scene: a benchmark scene with a random prompt, or a broad family.
 
     `variant` rotates the instruction among the scene's candidates (see the module docstring).
     `contrast`: the share of broad-family scenes drawn from the grammar's contrast cells instead
     (`generalize.contrast_scene`: a look-alike that differs only in one attribute). `hold_out`:
     a scene that shows a held-out composition (`generalize.HELD_OUT`) is drawn again. `mix`: how
-    the broad scenes are drawn (`BROAD_MIXES`)."""
+    the broad scenes are drawn (`BROAD_MIXES`). `focus`, `focus_share`: contrast cells drawn more
+    often (`generalize.draw_training_cell`)."""
     if variant < 0:
         raise ValueError(f"variant must be >= 0, got {variant}")
     if not hold_out:
-        return _draw(rng, task_mix, variant, contrast, mix)
+        return _draw(rng, task_mix, variant, contrast, mix, focus, focus_share)
     from delock.suites.tabletop.generalize import shows_held_out
 
     for _ in range(100):
-        scene = _draw(rng, task_mix, variant, contrast, mix)
+        scene = _draw(rng, task_mix, variant, contrast, mix, focus, focus_share)
         if not shows_held_out(scene):
             return scene
     raise RuntimeError("100 pre-training scenes in a row showed a held-out composition")
 
 
-def _draw(rng: np.random.Generator, task_mix: float, variant: int, contrast: float, mix: BroadMix) -> Scene:
+def _draw(rng: np.random.Generator, task_mix: float, variant: int, contrast: float, mix: BroadMix,
+          focus: tuple[tuple[str, float], ...] = (), focus_share: float = 0.0) -> Scene:
     if rng.random() < task_mix:
         task = spec.TASKS[_choice(rng, sorted(spec.TASKS))]
         i = _pick(rng, len(task.prompts), variant)
@@ -247,7 +250,7 @@ def _draw(rng: np.random.Generator, task_mix: float, variant: int, contrast: flo
     if contrast > 0 and rng.random() < contrast:  # no draw at 0: earlier pre-training data stay as they were
         from delock.suites.tabletop.generalize import contrast_scene
 
-        return contrast_scene(rng, variant, mix.contrast_weights)
+        return contrast_scene(rng, variant, mix.contrast_weights, focus, focus_share)
     names = list(FAMILIES)
     weights = np.array([FAMILIES[n][1] for n in names])
     name = names[int(rng.choice(len(names), p=weights / weights.sum()))]
