@@ -202,3 +202,54 @@ def test_the_balanced_mix_spreads_contrast_over_attributes_and_names_kinds_bare(
         from delock.suites.tabletop.config import SuiteConfig
 
         SuiteConfig(pretrain_mix="wide")
+
+
+def _report(rows):
+    return {"cells": [{"cell": name, "trials": 30, "successes": ok} for name, ok in rows]}
+
+
+def test_a_contrast_focus_draws_the_reports_missed_training_cells_by_their_misses(tmp_path):
+    from delock.suites.tabletop.config import SuiteConfig
+    from delock.suites.tabletop.env import _seed_rng
+    from delock.suites.tabletop.generalize import draw_training_cell, focus_weights
+
+    held = next(c.name for c in cells() if c.held_out)
+    rows = [("kind:same colour:ball>bowl", 20), ("colour:cup:red>blue", 27), ("colour:mug:red>green", 30), (held, 3)]
+    focus = focus_weights(_report(rows))
+    # misses weigh; a cell without misses and a held-out cell (never a training cell) get nothing
+    assert focus == (("colour:cup:red>blue", 3.0), ("kind:same colour:ball>bowl", 10.0))
+    drawn = Counter(draw_training_cell(_seed_rng(s), None, focus, 1.0).name for s in range(2000))
+    assert set(drawn) == {n for n, _ in focus}
+    assert drawn["kind:same colour:ball>bowl"] / 2000 == pytest.approx(10 / 13, abs=0.03)
+    half = Counter(draw_training_cell(_seed_rng(s), None, focus, 0.5).name in dict(focus) for s in range(2000))
+    assert half[True] / 2000 == pytest.approx(0.5 + 0.5 * 2 / 330, abs=0.04)
+    # no focus: the draws are the ones earlier data were made of (no extra random number)
+    assert [draw_training_cell(_seed_rng(s)).name for s in range(200)] == \
+           [draw_training_cell(_seed_rng(s), None, (), 0.5).name for s in range(200)]
+    # the suite config reads a report from its path; bad reports fail before any data are drawn
+    path = tmp_path / "generalize.json"
+    path.write_text(json.dumps(_report(rows)))
+    assert SuiteConfig(pretrain_contrast=0.5, pretrain_focus=str(path)).pretrain_focus == focus
+    with pytest.raises(ValueError, match="nothing to focus on"):
+        focus_weights(_report([("colour:mug:red>green", 30), (held, 0)]))
+    with pytest.raises(ValueError, match="does not build"):
+        focus_weights(_report([("colour:mug:teal>green", 3)]))
+    with pytest.raises(ValueError, match="not training cells"):
+        SuiteConfig(pretrain_contrast=0.5, pretrain_focus=((held, 1.0),))
+    with pytest.raises(ValueError, match="needs contrast scenes"):
+        SuiteConfig(pretrain_focus=str(path))
+    with pytest.raises(ValueError, match="cannot read"):
+        SuiteConfig(pretrain_contrast=0.5, pretrain_focus=str(tmp_path / "missing.json"))
+
+
+def test_pretrain_refuses_a_focus_it_cannot_use(tmp_path):
+    from delock.pretrain import PretrainConfig
+
+    with pytest.raises(ValueError, match="no such file"):
+        PretrainConfig(contrast_share=0.5, contrast_focus=tmp_path / "missing.json")
+    path = tmp_path / "generalize.json"
+    path.write_text(json.dumps(_report([("colour:cup:red>blue", 20)])))
+    with pytest.raises(ValueError, match="contrast-share"):
+        PretrainConfig(contrast_focus=path)
+    with pytest.raises(ValueError, match="apply to the tabletop suite only"):
+        PretrainConfig(suite="libero", contrast_focus=path)

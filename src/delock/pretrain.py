@@ -123,18 +123,18 @@ class PretrainConfig:
             raise ValueError(f"recovery_share must be in [0, 1], got {self.recovery_share}")
         if not 0.0 <= self.contrast_share <= 1.0:
             raise ValueError(f"contrast_share must be in [0, 1], got {self.contrast_share}")
-        if not 0.0 < self.contrast_focus_share <= 1.0:
-            raise ValueError(f"contrast_focus_share must be in (0, 1], got {self.contrast_focus_share}")
-        if self.contrast_focus is not None and not Path(self.contrast_focus).is_file():
-            raise ValueError(f"--contrast-focus {self.contrast_focus}: no such file")
-        if self.contrast_focus is not None and not self.contrast_share > 0:
-            raise ValueError("--contrast-focus needs contrast scenes: give --contrast-share > 0")
         unsupported = [k for k, default in SUITE_OPTION_DEFAULTS.items()
                        if k not in suite.pretrain_options and getattr(self, k) != default]
         if unsupported:
             owners = [s.name for s in SUITES.values() if all(k in s.pretrain_options for k in unsupported)]
             raise ValueError(f"{', '.join(unsupported)} apply to the {' / '.join(owners) or 'no'} suite only, "
                              f"not {self.suite}")
+        if not 0.0 < self.contrast_focus_share <= 1.0:
+            raise ValueError(f"contrast_focus_share must be in (0, 1], got {self.contrast_focus_share}")
+        if self.contrast_focus is not None and not Path(self.contrast_focus).is_file():
+            raise ValueError(f"--contrast-focus {self.contrast_focus}: no such file")
+        if self.contrast_focus is not None and not self.contrast_share > 0:
+            raise ValueError("--contrast-focus needs contrast scenes: give --contrast-share > 0")
         if self.stem_channels is not None and any(c < 1 for c in self.stem_channels):
             raise ValueError(f"stem_channels must be positive, got {self.stem_channels}")
         if self.token_merge is not None and self.token_merge < 1:
