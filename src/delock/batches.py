@@ -34,6 +34,8 @@ def train_batch_from_numpy(batch: Mapping[str, Any]) -> TrainBatch:
         else torch.from_numpy(np.asarray(batch["grounding"], dtype=np.float32)),
         objects=None if batch.get("objects") is None
         else {c: torch.from_numpy(np.asarray(o, dtype=np.float32)) for c, o in batch["objects"].items()},
+        goal_places=None if batch.get("goal_places") is None
+        else {c: torch.from_numpy(np.asarray(g, dtype=np.float32)) for c, g in batch["goal_places"].items()},
     )
 
 
@@ -70,6 +72,7 @@ def shard_batch(batch: TrainBatch | Mapping[str, Any], rank: int, world: int) ->
         actions=batch.actions[part],
         grounding=None if batch.grounding is None else batch.grounding[part],
         objects=None if batch.objects is None else {c: o[part] for c, o in batch.objects.items()},
+        goal_places=None if batch.goal_places is None else {c: g[part] for c, g in batch.goal_places.items()},
     )
 
 
@@ -121,4 +124,6 @@ def _concat(parts: list[Mapping[str, Any]]) -> dict[str, Any]:
         "grounding": np.concatenate([p["grounding"] for p in parts]) if all("grounding" in p for p in parts) else None,
         "objects": {c: np.concatenate([p["objects"][c] for p in parts]) for c in parts[0]["objects"]}
         if all("objects" in p for p in parts) else None,
+        "goal_places": {c: np.concatenate([p["goal_places"][c] for p in parts]) for c in parts[0]["goal_places"]}
+        if all("goal_places" in p for p in parts) else None,
     }

@@ -19,6 +19,10 @@ On disk a dataset is a directory:
                                                                and its kind's index in the manifest's
                                                                meta["object_kinds"]; NaN: none there
                                                                (privileged, for the encoder's kind loss)
+                      goal_place_<camera>   float32 (F, 2)       optional: where the thing to grasp is in
+                                                               that camera's image (row, col as
+                                                               fractions); NaN: held, or not in view
+                                                               (privileged, for the expert's pointing loss)
 
 Frame t holds the observation before action t; both action columns describe the same command
 (absolute = ee + delta * max_step), so a model can be trained on either. Episodes are kept only
@@ -68,15 +72,20 @@ class DemoDataset:
     meta: dict = field(default_factory=dict)
     grounding: np.ndarray | None = None
     objects: dict[str, np.ndarray] | None = None
+    goal_places: dict[str, np.ndarray] | None = None
 
     def __post_init__(self) -> None:
         f = len(self.state)
+        if self.goal_places is not None and set(self.goal_places) != set(self.images):
+            raise ValueError(f"goal places are given for cameras {sorted(self.goal_places)}, "
+                             f"the images are {sorted(self.images)}")
         if self.objects is not None:
             if set(self.objects) != set(self.images):
                 raise ValueError(f"objects are given for cameras {sorted(self.objects)}, the images are {sorted(self.images)}")
             if "object_kinds" not in self.meta:
                 raise ValueError("object labels need meta['object_kinds'] (the kinds their indices name)")
         for name, a in [*self.images.items(), *self.image_masks.items(), *(self.objects or {}).items(),
+                        *(self.goal_places or {}).items(),
                         ("actions_delta", self.actions_delta), ("actions_absolute", self.actions_absolute),
                         ("episode_index", self.episode_index), ("frame_index", self.frame_index),
                         *([("grounding", self.grounding)] if self.grounding is not None else [])]:
@@ -112,7 +121,7 @@ class DemoDataset:
         arrays = [*self.images.values(), *self.image_masks.values(), self.state, self.actions_delta,
                   self.actions_absolute, self.episode_index, self.frame_index]
         arrays += [self.grounding] if self.grounding is not None else []
-        arrays += list((self.objects or {}).values())
+        arrays += list((self.objects or {}).values()) + list((self.goal_places or {}).values())
         return int(sum(a.nbytes for a in arrays))
 
     def actions(self, action_repr: str = "delta") -> np.ndarray:
@@ -166,6 +175,8 @@ class DemoDataset:
         extra = {} if self.grounding is None else {"grounding": self.grounding[f]}
         if self.objects is not None:
             extra["objects"] = {c: o[f] for c, o in self.objects.items()}
+        if self.goal_places is not None:
+            extra["goal_places"] = {c: g[f] for c, g in self.goal_places.items()}
         return extra | {
             "images": {c: im[f] for c, im in self.images.items()},
             "image_masks": {c: m[f] for c, m in self.image_masks.items()},
@@ -196,6 +207,7 @@ class DemoDataset:
         if self.grounding is not None:
             out["grounding"] = self.grounding
         out |= {f"objects_{c}": a for c, a in (self.objects or {}).items()}
+        out |= {f"goal_place_{c}": a for c, a in (self.goal_places or {}).items()}
         return out
 
     def save(self, path: str | Path, overwrite: bool = False, compress: bool = True) -> Path:
@@ -272,6 +284,7 @@ class DemoDataset:
                 frame_index=arrays["frame_index"], episodes=manifest["episodes"], meta=manifest.get("meta", {}),
                 grounding=arrays.get("grounding"),
                 objects={c: arrays[f"objects_{c}"] for c in cams} if f"objects_{cams[0]}" in arrays else None,
+                goal_places={c: arrays[f"goal_place_{c}"] for c in cams} if f"goal_place_{cams[0]}" in arrays else None,
             )
         except KeyError as e:
             raise ValueError(f"dataset {path}: missing {e}") from None

@@ -85,6 +85,9 @@ class TrainBatch:
     objects: optional, per camera a float tensor (B, M, 3): each object's place in that image (row,
     col as fractions of its side) and its kind's index, NaN where none: the label of the encoder's
     kind co-training loss.
+    goal_places: optional, per camera a float tensor (B, 2): where the thing to grasp is in that
+    image (row, col as fractions), NaN where held or out of view: the label of the action expert's
+    pointing loss.
     """
 
     obs: Observation
@@ -92,6 +95,7 @@ class TrainBatch:
     actions: Tensor
     grounding: Tensor | None = None
     objects: Mapping[str, Tensor] | None = None
+    goal_places: Mapping[str, Tensor] | None = None
 
 
 @runtime_checkable

@@ -71,6 +71,9 @@ class PretrainConfig:
     # the encoder's kind loss weight where the demos label objects (0: none, no kind head; model card
     # "What the encoder hands on"): each image token must say which kinds stand in its cell
     kind_weight: float = 0.0
+    # the action expert's pointing loss weight where the demos say where the thing to grasp is in
+    # each image (0: none; model card "Look-alikes"): its first cross-attention head must attend there
+    pointing_weight: float = 0.0
     first_frame_share: float = 0.25  # batch share at episodes' first frames (model card "Binding the concept words")
     grip_frame_share: float = 0.0    # share at the frames just before the expert closes or opens the gripper
     instructions_per_scene: int | None = None  # tabletop: each scene under this many instructions (None: 2; LIBERO 1)
@@ -110,6 +113,8 @@ class PretrainConfig:
             raise ValueError(f"grounding_weight must be >= 0, got {self.grounding_weight}")
         if self.kind_weight < 0:
             raise ValueError(f"kind_weight must be >= 0, got {self.kind_weight}")
+        if self.pointing_weight < 0:
+            raise ValueError(f"pointing_weight must be >= 0, got {self.pointing_weight}")
         if not 0.0 <= self.first_frame_share <= 1.0:
             raise ValueError(f"first_frame_share must be in [0, 1], got {self.first_frame_share}")
         if not 0.0 <= self.grip_frame_share <= 1.0 - self.first_frame_share:
@@ -165,7 +170,8 @@ def vocabulary(prompts) -> tuple[str, ...]:
 
 def co_trained_loss(weights: dict[str, float]):
     """loss_fn for the trainer: flow loss + Σ weight · loss of each co-training head named
-    ("grounding": the prefix's localisation head; "kinds": the encoder's kind head)."""
+    ("grounding": the prefix's localisation head; "kinds": the encoder's kind head; "pointing": the
+    expert's first cross-attention head on the thing to grasp)."""
     if not weights or any(not w > 0 for w in weights.values()):
         raise ValueError(f"co-training weights must be > 0, got {weights}")
     heads = tuple(weights)
@@ -239,6 +245,8 @@ def run(cfg: PretrainConfig) -> Path:
     kinds = cfg.kind_weight > 0 and data.objects is not None
     if cfg.kind_weight > 0 and not kinds:
         raise ValueError(f"--kind-weight {cfg.kind_weight}: the {cfg.suite} demos carry no object labels")
+    if cfg.pointing_weight > 0 and data.goal_places is None:
+        raise ValueError(f"--pointing-weight {cfg.pointing_weight}: the {cfg.suite} demos carry no goal places")
     sizes = {k: v for k, v in (("stem_channels", cfg.stem_channels), ("token_merge", cfg.token_merge),
                                ("expert_width", cfg.expert_width)) if v is not None}
     model_cfg = TinyVLAConfig.preset(cfg.size, words=words, **data_shapes(data), **sizes,
@@ -260,6 +268,7 @@ def run(cfg: PretrainConfig) -> Path:
     out = Path(cfg.out)
     weights = {"grounding": cfg.grounding_weight} if grounded else {}
     weights |= {"kinds": cfg.kind_weight} if kinds else {}
+    weights |= {"pointing": cfg.pointing_weight} if cfg.pointing_weight > 0 else {}
     loss = {"loss_fn": co_trained_loss(weights)} if weights else {}
     batches = DatasetBatches([data], action_repr=cfg.action_repr, horizon=model_cfg.horizon,
                              first_frame_share=cfg.first_frame_share, grip_frame_share=cfg.grip_frame_share)

@@ -14,7 +14,11 @@ tokens must find the object the words name; the head plays no part in acting. Wi
 `object_kinds > 0` the encoder has a kind head (`vision.kind_head`): from each image token the
 prefix gets, which kinds of object stand in that token's cell; its loss (`kind_loss`) keeps the
 objects' shapes in the tokens, which the flow loss alone lets the encoder drop (model card,
-"What the encoder hands on"). It plays no part in acting either.
+"What the encoder hands on"). It plays no part in acting either. The pointing loss
+(`pointing_loss`, no parameters of its own) asks the first cross-attention head of every expert
+block to put its attention on the image cells where the thing to grasp is: a classification,
+which commits to one object where a regressed plan between two look-alikes averages them
+(model card, "Look-alikes").
 
 The prefix's keys/values for every expert layer are computed once per chunk (`build_prefix()`) and
 reused at every Euler step (`velocity()`), as OpenPI's KV cache does.
@@ -39,6 +43,7 @@ from delock.checkpoint import (CheckpointError, atomic_write_bytes, atomic_write
 from delock.flow import flow_matching_pair, sample_flow_time
 from delock.policy import Observation, PrefixAttention, TrainBatch
 
+CO_TRAINING_HEADS = ("grounding", "kinds", "pointing")  # `TinyVLA.co_training_losses`
 VLM_LORA_PATTERN = r"prefix\.blocks\.\d+\.(attn\.(q|k|v|o)_proj|mlp\.(up|down)_proj)"
 EXPERT_LORA_PATTERN = r"expert\.blocks\.\d+\.((self_attn|cross_attn)\.(q|k|v|o)_proj|mlp\.(up|down)_proj)"
 
@@ -61,6 +66,13 @@ class Attention(nn.Module):
 
     def kv(self, source: Tensor) -> tuple[Tensor, Tensor]:
         return self._split(self.k_proj(source)), self._split(self.v_proj(source))
+
+    def head_probs(self, x: Tensor, kv: tuple[Tensor, Tensor], key_bias: Tensor, head: int = 0) -> Tensor:
+        """One head's attention probabilities, (B, queries, keys): what `forward` computes inside
+        scaled_dot_product_attention, which does not return them."""
+        q = self.q_proj(x).view(*x.shape[:2], self.heads, -1)[:, :, head]
+        scores = q @ kv[0][:, head].transpose(-1, -2) / math.sqrt(q.shape[-1])
+        return (scores + key_bias[:, 0]).softmax(-1)
 
     def forward(self, x: Tensor, kv: tuple[Tensor, Tensor], key_bias: Tensor | None = None) -> Tensor:
         """key_bias: (B, 1, 1, L) additive, 0 for real keys and -inf for masked ones (`key_bias()`)."""
@@ -123,12 +135,17 @@ class ExpertBlock(nn.Module):
         offset = torch.tensor([0.0, 1.0, 1.0, 0.0, 1.0, 1.0]).repeat_interleave(dim)
         self.register_buffer("modulation_offset", offset, persistent=False)
 
-    def forward(self, x: Tensor, time_emb: Tensor, prefix_kv: tuple[Tensor, Tensor], prefix_bias: Tensor) -> Tensor:
+    def forward(self, x: Tensor, time_emb: Tensor, prefix_kv: tuple[Tensor, Tensor], prefix_bias: Tensor,
+                pointer: list[Tensor] | None = None) -> Tensor:
+        """pointer: a list that gets the first cross-attention head's probabilities (the pointing loss's)."""
         modulation = self.modulation(time_emb) + self.modulation_offset
         s1, c1, g1, s2, c2, g2 = modulation[:, None, :].chunk(6, dim=-1)  # c, g: 1 + scale, 1 + gate
         h = self.norm1(x) * c1 + s1
         x = x + g1 * self.self_attn(h, self.self_attn.kv(h))
-        x = x + self.cross_attn(self.norm_cross(x), prefix_kv, prefix_bias)
+        h = self.norm_cross(x)
+        if pointer is not None:
+            pointer.append(self.cross_attn.head_probs(h, prefix_kv, prefix_bias))
+        x = x + self.cross_attn(h, prefix_kv, prefix_bias)
         h = self.norm2(x) * c2 + s2
         return x + g2 * self.mlp(h)
 
@@ -348,7 +365,9 @@ class TinyVLA(nn.Module):
     def slice_prefix(self, prefix: Prefix, rows: int) -> Prefix:
         return Prefix(prefix.tokens[:rows], tuple((k[:rows], v[:rows]) for k, v in prefix.kv), prefix.bias[:rows])
 
-    def velocity(self, prefix: Prefix, x_t: Tensor, t: float | Tensor) -> Tensor:
+    def velocity(self, prefix: Prefix, x_t: Tensor, t: float | Tensor, pointer: list[Tensor] | None = None) -> Tensor:
+        """pointer: a list that gets, per expert block, the first cross-attention head's
+        probabilities (B, horizon, prefix length), for the pointing loss."""
         batch = x_t.shape[0]
         if prefix.tokens.shape[0] != batch:
             raise ValueError(f"x_t has {batch} rows but the prefix has {prefix.tokens.shape[0]}")
@@ -358,7 +377,7 @@ class TinyVLA(nn.Module):
         time_emb = self.expert.time_mlp_out(F.silu(self.expert.time_mlp_in(time_embedding(t, self.expert.time_periods))))
         x = self.expert.action_in(x_t) + self.expert.pos
         for block, kv in zip(self.expert.blocks, prefix.kv):
-            x = block(x, time_emb, kv, prefix.bias)
+            x = block(x, time_emb, kv, prefix.bias, pointer)
         return self.expert.action_out(self.expert.norm_out(x))
 
     def flow_loss(self, batch: TrainBatch, generator: torch.Generator | None = None) -> Tensor:
@@ -382,10 +401,11 @@ class TinyVLA(nn.Module):
     def co_training_losses(self, batch: TrainBatch, generator: torch.Generator | None = None,
                            heads: Sequence[str] = ()) -> dict[str, Tensor]:
         """Per-sample losses of one forward: "flow", and those of the co-training `heads` named
-        ("grounding": the prefix's localisation regression; "kinds": the encoder's kind head)."""
-        unknown = set(heads) - {"grounding", "kinds"}
+        ("grounding": the prefix's localisation regression; "kinds": the encoder's kind head;
+        "pointing": the expert's first cross-attention head on the thing to grasp)."""
+        unknown = set(heads) - set(CO_TRAINING_HEADS)
         if unknown:
-            raise ValueError(f"unknown co-training heads {sorted(unknown)}; this model has 'grounding' and 'kinds'")
+            raise ValueError(f"unknown co-training heads {sorted(unknown)}; this model has {', '.join(CO_TRAINING_HEADS)}")
         rows = batch.actions.shape[0]
         if "grounding" in heads:
             if not self.cfg.grounding_dim:
@@ -403,8 +423,18 @@ class TinyVLA(nn.Module):
             missing = [c for c in self.cfg.cameras if c not in batch.objects]
             if missing:
                 raise ValueError(f"the batch has no object labels for cameras {missing}")
-        flow, _, _, (tokens, mask), features = self._flow_pass(batch, generator)
+        pointer: list[Tensor] | None = None
+        if "pointing" in heads:
+            if batch.goal_places is None:
+                raise ValueError("the batch has no goal places (data generated without them?)")
+            missing = [c for c in self.cfg.cameras if c not in batch.goal_places]
+            if missing:
+                raise ValueError(f"the batch has no goal places for cameras {missing}")
+            pointer = []
+        flow, _, _, (tokens, mask), features = self._flow_pass(batch, generator, pointer=pointer)
         out = {"flow": flow}
+        if pointer is not None:
+            out["pointing"] = self.pointing_loss(pointer, batch.goal_places, features.mask)
         if "grounding" in heads:
             where = batch.grounding.to(flow.device, torch.float32)
             known = ~torch.isnan(where)  # NaN: no label at this frame (e.g. the object is in the gripper)
@@ -428,15 +458,40 @@ class TinyVLA(nn.Module):
         bce = F.binary_cross_entropy_with_logits(logits, targets, reduction="none")
         return bce.sum(-1).mean(dim=(1, 2))
 
+    def pointing_cells(self, goal_places: Mapping[str, Tensor], image_mask: Tensor) -> Tensor:
+        """(B, prefix length) bool: the image tokens whose cell holds the thing to grasp, in every
+        camera that sees it and that the policy gets (absent cameras' tokens are masked keys)."""
+        batch, g = image_mask.shape[0], self.cfg.grid
+        n_img = g * g
+        length = image_mask.shape[1] + 1 + self.cfg.max_prompt_len
+        cells = torch.zeros(batch, length, dtype=torch.bool, device=image_mask.device)
+        rows = torch.arange(batch, device=image_mask.device)
+        for i, cam in enumerate(self.cfg.cameras):
+            place = goal_places[cam].to(image_mask.device, torch.float32)
+            seen = ~torch.isnan(place).any(-1) & image_mask[:, i * n_img]
+            rc = (place.nan_to_num(0.0) * g).floor().long().clamp(0, g - 1)
+            cells[rows[seen], (i * n_img + rc[:, 0] * g + rc[:, 1])[seen]] = True
+        return cells
+
+    def pointing_loss(self, pointer: Sequence[Tensor], goal_places: Mapping[str, Tensor], image_mask: Tensor) -> Tensor:
+        """Per-sample −log of the attention mass that the first cross-attention head of every expert
+        block (`pointer`: (B, horizon, L) each) puts on the thing to grasp's cells (`pointing_cells`),
+        mean over blocks and action tokens; 0 for rows with no label (held, or seen by no camera)."""
+        cells = self.pointing_cells(goal_places, image_mask)
+        mass = torch.stack([(p * cells[:, None, :]).sum(-1) for p in pointer])  # (blocks, B, horizon)
+        loss = -mass.clamp_min(1e-6).log().mean(dim=(0, 2))
+        return loss * cells.any(1)
+
     def flow_loss_and_hidden(self, batch: TrainBatch, generator: torch.Generator | None = None,
                              hidden_layer: int | None = None) -> tuple[Tensor, Tensor | None, Tensor]:
         """Per-sample flow loss, the image tokens after prefix block `hidden_layer` (or None),
         and the image-token mask (for alignment losses such as Spatial Forcing)."""
         return self._flow_pass(batch, generator, hidden_layer)[:3]
 
-    def _flow_pass(self, batch: TrainBatch, generator: torch.Generator | None, hidden_layer: int | None = None):
+    def _flow_pass(self, batch: TrainBatch, generator: torch.Generator | None, hidden_layer: int | None = None,
+                   pointer: list[Tensor] | None = None):
         """One training forward: (per-sample flow loss, hidden image tokens, image mask, (prefix tokens, mask),
-        image features)."""
+        image features); `pointer` gets the expert's pointing-head probabilities (`velocity`)."""
         actions = batch.actions.to(self.expert.pos.device, torch.float32)
         features = self.encode_images(batch.obs)
         tokens, mask, hidden = self.prefix_tokens(features, batch.prompts, batch.obs.state, return_layer=hidden_layer)
@@ -444,7 +499,7 @@ class TinyVLA(nn.Module):
         noise = torch.randn(actions.shape, generator=generator, device=actions.device)
         t = sample_flow_time(actions.shape[0], generator=generator, device=actions.device)
         x_t, target = flow_matching_pair(actions, noise, t)
-        loss = (self.velocity(prefix, x_t, t) - target).pow(2).mean(dim=(1, 2))
+        loss = (self.velocity(prefix, x_t, t, pointer) - target).pow(2).mean(dim=(1, 2))
         return loss, hidden, features.mask, (tokens, mask), features
 
     def vision_parameters(self) -> list[str]:

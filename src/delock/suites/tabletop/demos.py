@@ -17,7 +17,7 @@ from delock.suites.tabletop.expert import SLIP_PHASES, commands_to_actions, expe
 from delock.suites.tabletop.setup import DEFAULT
 from delock.suites.tabletop.world import KIND_CLASSES
 
-_FRAME_KEYS = ("state", "actions_delta", "actions_absolute")  # (F, 3) each; plus grounding (F, 4) and objects
+_FRAME_KEYS = ("state", "actions_delta", "actions_absolute")  # (F, 3) each; plus grounding (F, 4), objects, goal places
 
 
 class _Columns:
@@ -75,6 +75,7 @@ def _rollout_batch(env: TabletopEnv, seeds: np.ndarray, condition, rng: np.rando
         scratch |= {k: np.empty((horizon, n, 3), np.float32) for k in _FRAME_KEYS}
         scratch["grounding"] = np.empty((horizon, n, 4), np.float32)
         scratch |= {f"objects_{c}": np.empty((horizon, n, MAX_OBJECTS, 3), np.float32) for c in obs["images"]}
+        scratch |= {f"goal_place_{c}": np.empty((horizon, n, 2), np.float32) for c in obs["images"]}
     phase, reach, budget = _slip_plan(env, seeds)
     slipped = np.zeros(n, dtype=bool)
     t = 0
@@ -91,6 +92,8 @@ def _rollout_batch(env: TabletopEnv, seeds: np.ndarray, condition, rng: np.rando
         scratch["grounding"][t, live] = env.goal_points()[live]
         for c, points in env.object_points().items():
             scratch[f"objects_{c}"][t, live] = points[live]
+        for c, place in env.goal_places().items():
+            scratch[f"goal_place_{c}"][t, live] = place[live]
         # The recorded actions are the expert's; a slip changes only the executed gripper.
         action = delta if env.config.action_repr == "delta" else absolute
         if budget.any():  # episodes armed with a slip not yet spent (none without recovery demos)
@@ -163,6 +166,7 @@ def generate_demos(source: str, episodes: int, seed: int = 0, config: SuiteConfi
         frame_index=np.concatenate([np.arange(k, dtype=np.int32) for k in lengths]),
         episodes=metas, grounding=cols["grounding"],
         objects={c: cols[f"objects_{c}"] for c in spec.CAMERAS},
+        goal_places={c: cols[f"goal_place_{c}"] for c in spec.CAMERAS},
         meta={"suite": "tabletop", "object_kinds": list(KIND_CLASSES), "source": source, "seed": int(seed), "condition": cond,
               "expert_failures": failed, "config": asdict(config), "state_dim": STATE_DIM, "action_dim": ACTION_DIM},
     )

@@ -284,6 +284,10 @@ class TabletopEnv:
         The thing to grasp is NaN (no label) while it is in the gripper: it is then where the
         gripper is, which says nothing about the words.
         """
+        return self._goal_xy().astype(np.float32)
+
+    def _goal_xy(self) -> np.ndarray:
+        """`goal_points` in float64 (the projection to pixels floors them)."""
         r = np.arange(self.num_envs)
         kind, obj, tgt = self.goal[:, 0], np.maximum(self.goal[:, 1], 0), np.maximum(self.goal[:, 2], 0)
         knob = self.handle_pos()[r, np.minimum(tgt, MAX_DOORS - 1)]
@@ -293,7 +297,7 @@ class TabletopEnv:
         dest = np.where((kind == OPEN)[:, None], knob, dest)
         held = np.where(kind == OPEN, self.held_door == tgt, self.held_obj == obj)
         subject = np.where(held[:, None], np.nan, subject)
-        return np.concatenate([subject, dest], axis=1).astype(np.float32)
+        return np.concatenate([subject, dest], axis=1)
 
     def object_points(self) -> dict[str, np.ndarray]:
         """Where each object is in each camera's current image, and what kind it is: per camera
@@ -304,14 +308,36 @@ class TabletopEnv:
         `TinyVLA.kind_loss`), never a policy input. Valid for the last observation returned.
         """
         out = {}
-        for name, cam in self.cameras.items():
-            rc = (self.project(name, self.obj_pos) + 0.5) / cam.size
-            if name in self._views:  # where each row's camera mount shows them
-                rc = view_points(*self._views[name][2:], rc[..., ::-1])[..., ::-1]
-            seen = self.obj_present & np.all((rc >= 0) & (rc < 1), axis=-1)
+        for name, rc in self._image_places(self.obj_pos).items():
+            seen = self.obj_present & ~np.isnan(rc[..., 0])
             points = np.concatenate([rc, self.obj_kind[..., None]], axis=-1).astype(np.float32)
             points[~seen] = np.nan
             out[name] = points
+        return out
+
+    def goal_places(self) -> dict[str, np.ndarray]:
+        """Where the thing to grasp (`goal_points`' first two) is in each camera's current image:
+        per camera (n, 2) float32 of (row, col) as fractions of the image side; NaN while it is in
+        the gripper or outside the image.
+
+        Privileged labels for the action expert's pointing loss (`TinyVLA.pointing_loss`), never a
+        policy input. Valid for the last observation returned.
+        """
+        subject = self._goal_xy()[:, None, :2]
+        held = np.isnan(subject).any(-1)
+        places = self._image_places(np.where(held[..., None], 0.0, subject))
+        return {name: np.where(held[..., None], np.nan, rc)[:, 0].astype(np.float32) for name, rc in places.items()}
+
+    def _image_places(self, xy: np.ndarray) -> dict[str, np.ndarray]:
+        """Table points (n, k, 2) -> per camera (n, k, 2) float64 (row, col) as fractions of the
+        image side in each row's current view (its camera mount's too); NaN outside the image."""
+        out = {}
+        for name, cam in self.cameras.items():
+            rc = (self.project(name, xy) + 0.5) / cam.size
+            if name in self._views:  # where each row's camera mount shows them
+                rc = view_points(*self._views[name][2:], rc[..., ::-1])[..., ::-1]
+            inside = np.all((rc >= 0) & (rc < 1), axis=-1)
+            out[name] = np.where(inside[..., None], rc, np.nan)
         return out
 
     def _angle_at(self, rows: np.ndarray, k: np.ndarray, point: np.ndarray) -> np.ndarray:
