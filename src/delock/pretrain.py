@@ -72,7 +72,8 @@ class PretrainConfig:
     # "What the encoder hands on"): each image token must say which kinds stand in its cell
     kind_weight: float = 0.0
     # the action expert's pointing loss weight where the demos say where the thing to grasp is in
-    # each image (0: none; model card "Look-alikes"): its first cross-attention head must attend there
+    # each image (0: none; model card "A contrast focus, and a pointing loss"): its first
+    # cross-attention head must attend there
     pointing_weight: float = 0.0
     first_frame_share: float = 0.25  # batch share at episodes' first frames (model card "Binding the concept words")
     grip_frame_share: float = 0.0    # share at the frames just before the expert closes or opens the gripper

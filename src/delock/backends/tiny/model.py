@@ -17,8 +17,9 @@ objects' shapes in the tokens, which the flow loss alone lets the encoder drop (
 "What the encoder hands on"). It plays no part in acting either. The pointing loss
 (`pointing_loss`, no parameters of its own) asks the first cross-attention head of every expert
 block to put its attention on the image cells where the thing to grasp is: a classification,
-which commits to one object where a regressed plan between two look-alikes averages them
-(model card, "Look-alikes").
+which commits to one object where a regressed plan between two look-alikes averages them. It is
+learnt, and it did not lift the generalist's grounding (model card, "A contrast focus, and a
+pointing loss"); it stays an option, off by default.
 
 The prefix's keys/values for every expert layer are computed once per chunk (`build_prefix()`) and
 reused at every Euler step (`velocity()`), as OpenPI's KV cache does.
