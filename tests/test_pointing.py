@@ -146,3 +146,8 @@ def test_pretrain_pointing_weight_trains_the_head_and_keeps_the_checkpoint_forma
     assert json.loads((tmp_path / "p" / "model" / "metadata.json").read_text())["pretrain"]["pointing_weight"] == 0.5
     with pytest.raises(ValueError, match="pointing_weight"):
         PretrainConfig(pointing_weight=-1.0)
+    # a suite whose demos carry no such labels is refused before any data are generated
+    with pytest.raises(ValueError, match="libero demos carry no goal places"):
+        PretrainConfig(suite="libero", pointing_weight=0.5)
+    with pytest.raises(ValueError, match="libero demos carry no object labels"):
+        PretrainConfig(suite="libero", kind_weight=1.0)

@@ -121,6 +121,10 @@ class PretrainConfig:
         if not 0.0 <= self.grip_frame_share <= 1.0 - self.first_frame_share:
             raise ValueError(f"grip_frame_share must be in [0, 1 - first_frame_share], got {self.grip_frame_share}")
         suite = get_suite(self.suite)
+        for weight, label, flag, what in ((self.kind_weight, "objects", "--kind-weight", "object labels"),
+                                          (self.pointing_weight, "goal_places", "--pointing-weight", "goal places")):
+            if weight > 0 and label not in suite.demo_labels:
+                raise ValueError(f"{flag} {weight}: the {self.suite} demos carry no {what}")
         if self.instructions_per_scene is None:  # resolved here, so the checkpoint's metadata records it
             object.__setattr__(self, "instructions_per_scene", suite.default_instructions_per_scene)
         if not 1 <= self.instructions_per_scene <= 4:
@@ -243,11 +247,7 @@ def run(cfg: PretrainConfig) -> Path:
     grounded = cfg.grounding_weight > 0 and data.grounding is not None
     if cfg.grounding_weight > 0 and not grounded:
         print(f"  the {cfg.suite} demos carry no grounding labels: training on the flow loss alone")
-    kinds = cfg.kind_weight > 0 and data.objects is not None
-    if cfg.kind_weight > 0 and not kinds:
-        raise ValueError(f"--kind-weight {cfg.kind_weight}: the {cfg.suite} demos carry no object labels")
-    if cfg.pointing_weight > 0 and data.goal_places is None:
-        raise ValueError(f"--pointing-weight {cfg.pointing_weight}: the {cfg.suite} demos carry no goal places")
+    kinds = cfg.kind_weight > 0  # the suite's demos carry object labels (checked in PretrainConfig)
     sizes = {k: v for k, v in (("stem_channels", cfg.stem_channels), ("token_merge", cfg.token_merge),
                                ("expert_width", cfg.expert_width)) if v is not None}
     model_cfg = TinyVLAConfig.preset(cfg.size, words=words, **data_shapes(data), **sizes,

@@ -22,6 +22,9 @@ class Suite(Protocol):
     commands: Mapping[str, str]
     # instructions each pre-training scene is recorded under by default (contrast pairs need 2)
     default_instructions_per_scene: int
+    # the privileged labels its demos carry for co-training losses (DemoDataset fields:
+    # "grounding", "objects", "goal_places"), so a loss that needs one is refused before any data
+    demo_labels: frozenset[str]
 
     def check_available(self) -> None:
         """Raise ImportError with the install command when the suite's extra is missing."""

@@ -16,6 +16,7 @@ class LiberoSuite:
     # CLI commands this suite implements itself (`delock suite show --suite NAME`): command -> target
     commands: dict = field(default_factory=lambda: {"suite show": "delock.suites.libero.show:ShowConfig:run"})
     default_instructions_per_scene: int = 1
+    demo_labels: frozenset = frozenset()
 
     def check_available(self) -> None:
         from delock.suites.libero import available

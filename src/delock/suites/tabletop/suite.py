@@ -26,6 +26,7 @@ class TabletopSuite:
     # CLI commands this suite implements itself (`delock suite show --suite NAME`): command -> target
     commands: dict = field(default_factory=lambda: {"suite show": "delock.suites.tabletop.show:ShowConfig:run"})
     default_instructions_per_scene: int = 2
+    demo_labels: frozenset = frozenset({"grounding", "objects", "goal_places"})
 
     def check_available(self) -> None:
         return None
