@@ -253,3 +253,33 @@ def test_pretrain_refuses_a_focus_it_cannot_use(tmp_path):
         PretrainConfig(contrast_focus=path)
     with pytest.raises(ValueError, match="apply to the tabletop suite only"):
         PretrainConfig(suite="libero", contrast_focus=path)
+
+
+def test_a_focus_over_several_reports_sums_their_misses_and_refuses_test_seeds(tmp_path):
+    from delock.pretrain import PretrainConfig
+    from delock.suites.tabletop.config import SuiteConfig
+    from delock.suites.tabletop.generalize import focus_weights
+
+    a = _report([("kind:same colour:ball>bowl", 20), ("colour:cup:red>blue", 27)]) | {"split": "validation"}
+    b = _report([("kind:same colour:ball>bowl", 26), ("colour:mug:red>green", 29)]) | {"split": "validation"}
+    summed = (("colour:cup:red>blue", 3.0), ("colour:mug:red>green", 1.0), ("kind:same colour:ball>bowl", 14.0))
+    assert focus_weights(a, b) == summed
+    paths = []
+    for name, report in (("a", a), ("b", b)):
+        paths.append(tmp_path / f"{name}.json")
+        paths[-1].write_text(json.dumps(report))
+    assert SuiteConfig(pretrain_contrast=0.5, pretrain_focus=tuple(paths)).pretrain_focus == summed
+    assert SuiteConfig(pretrain_contrast=0.5, pretrain_focus=paths[0]).pretrain_focus == focus_weights(a)
+    # the CLI's form: several paths; one path from Python is one report
+    assert PretrainConfig(contrast_share=0.5, contrast_focus=tuple(paths)).contrast_focus == tuple(paths)
+    assert PretrainConfig(contrast_share=0.5, contrast_focus=paths[0]).contrast_focus == (paths[0],)
+    with pytest.raises(ValueError, match="no such file"):
+        PretrainConfig(contrast_share=0.5, contrast_focus=(paths[0], tmp_path / "missing.json"))
+    with pytest.raises(ValueError, match="at least one"):
+        PretrainConfig(contrast_share=0.5, contrast_focus=())
+    with pytest.raises(ValueError, match="test seeds"):
+        focus_weights(a, b | {"split": "test"})
+    test_path = tmp_path / "test.json"
+    test_path.write_text(json.dumps(b | {"split": "test"}))
+    with pytest.raises(ValueError, match="test seeds"):
+        SuiteConfig(pretrain_contrast=0.5, pretrain_focus=(paths[0], test_path))

@@ -84,9 +84,10 @@ class PretrainConfig:
     # scene, held-out cells excluded)
     contrast_share: float = 0.0
     hold_out: bool = False         # tabletop: scenes showing a held-out composition are drawn again
-    # tabletop: a `delock generalize` report (generalize.json); a share `contrast_focus_share` of the contrast
-    # scenes draws its training cells by their misses (held-out cells never; model card "Look-alikes")
-    contrast_focus: Path | None = None
+    # tabletop: `delock generalize` reports (generalize.json, validation seeds); a share `contrast_focus_share`
+    # of the contrast scenes draws their training cells by their misses, summed over the reports (held-out
+    # cells never; model card "Look-alikes")
+    contrast_focus: tuple[Path, ...] | None = None
     contrast_focus_share: float = 0.5
     broad_mix: str = "base"        # tabletop: how the broad scenes are drawn (suites.tabletop.pretrain.BROAD_MIXES)
     # tabletop: each scene in a set-up drawn from this range (suites.tabletop.setup.SETUP_RANGES; None: the default set-up)
@@ -141,8 +142,13 @@ class PretrainConfig:
                              f"not {self.suite}")
         if not 0.0 < self.contrast_focus_share <= 1.0:
             raise ValueError(f"contrast_focus_share must be in (0, 1], got {self.contrast_focus_share}")
-        if self.contrast_focus is not None and not Path(self.contrast_focus).is_file():
-            raise ValueError(f"--contrast-focus {self.contrast_focus}: no such file")
+        if isinstance(self.contrast_focus, (str, os.PathLike)):  # one report, given from Python
+            object.__setattr__(self, "contrast_focus", (Path(self.contrast_focus),))
+        if self.contrast_focus is not None and not self.contrast_focus:
+            raise ValueError("--contrast-focus needs at least one generalize report")
+        for path in self.contrast_focus or ():
+            if not Path(path).is_file():
+                raise ValueError(f"--contrast-focus {path}: no such file")
         if self.contrast_focus is not None and not self.contrast_share > 0:
             raise ValueError("--contrast-focus needs contrast scenes: give --contrast-share > 0")
         if self.stem_channels is not None and any(c < 1 for c in self.stem_channels):
@@ -227,6 +233,15 @@ def data_shapes(data) -> dict:
             "state_dim": int(data.state.shape[1]), "action_dim": int(data.actions_delta.shape[1])}
 
 
+def _jsonable(value):
+    """A config value as the run record stores it: paths (alone or in a tuple) as strings."""
+    if isinstance(value, Path):
+        return str(value)
+    if isinstance(value, tuple):
+        return [_jsonable(v) for v in value]
+    return value
+
+
 def run(cfg: PretrainConfig) -> Path:
     if cfg.processes > 1 and "WORLD_SIZE" not in os.environ:
         return launch(cfg)
@@ -276,7 +291,7 @@ def run(cfg: PretrainConfig) -> Path:
     train(model, batches, train_cfg, out, **loss)
     wall = time.time() - t0
     record = RunRecord(kind="generalist", suite=cfg.suite, action_repr=cfg.action_repr, extra={
-        "pretrain": {k: str(v) if isinstance(v, Path) else v for k, v in asdict(cfg).items()},
+        "pretrain": {k: _jsonable(v) for k, v in asdict(cfg).items()},
         "frames": data.num_frames,
         "data_seconds": round(t_data, 1),
         "wall_seconds": round(wall, 1),

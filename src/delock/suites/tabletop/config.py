@@ -47,9 +47,9 @@ class SuiteConfig:
         composition (`generalize.HELD_OUT`), so `delock generalize` tests them unseen.
     pretrain_mix: how the broad scenes are drawn, a name of `pretrain.BROAD_MIXES` ("base": as
         every generalist up to v6 saw them).
-    pretrain_focus: contrast cells drawn more often, (cell name, weight) pairs, or the path of a
-        `delock generalize` report whose training cells then weigh their misses
-        (`generalize.focus_weights`); () for none. A share `pretrain_focus_share` of the contrast
+    pretrain_focus: contrast cells drawn more often, (cell name, weight) pairs, or the path(s) of
+        `delock generalize` reports whose training cells then weigh their misses, summed over the
+        reports (`generalize.focus_weights`); () for none. A share `pretrain_focus_share` of the contrast
         scenes picks a focus cell by its weight, the rest are drawn as `pretrain_mix` says.
     setup: the deployment's appearance and embodiment (`setup.Setup`; a dict as `asdict` wrote
         it is read back); the default is the identity.
@@ -118,17 +118,20 @@ class SuiteConfig:
         from delock.suites.tabletop.generalize import check_focus, focus_weights
 
         focus = self.pretrain_focus
+        if isinstance(focus, (str, PathLike)):
+            focus = (focus,)
         if focus is None:
             focus = ()
-        elif isinstance(focus, (str, PathLike)):
-            path = Path(focus)
-            try:
-                report = json.loads(path.read_text())
-            except (OSError, json.JSONDecodeError) as err:
-                raise ValueError(f"pretrain_focus: cannot read the generalize report {path}: {err}") from err
-            focus = focus_weights(report)
         elif isinstance(focus, Mapping):
             focus = tuple(sorted((str(k), float(v)) for k, v in focus.items()))
+        elif focus and all(isinstance(f, (str, PathLike)) for f in focus):  # report paths: misses summed
+            reports = []
+            for path in map(Path, focus):
+                try:
+                    reports.append(json.loads(path.read_text()))
+                except (OSError, json.JSONDecodeError) as err:
+                    raise ValueError(f"pretrain_focus: cannot read the generalize report {path}: {err}") from err
+            focus = focus_weights(*reports)
         else:
             focus = tuple((str(n), float(w)) for n, w in focus)
         if focus:

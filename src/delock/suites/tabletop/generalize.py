@@ -112,23 +112,32 @@ def _training_pool() -> tuple[tuple[Cell, ...], dict[str, tuple[Cell, ...]]]:
     return pool, {a: tuple(c for c in pool if c.attribute == a) for a in ATTRIBUTES}
 
 
-def focus_weights(report: Mapping) -> tuple[tuple[str, float], ...]:
-    """Contrast-cell weights from a `delock generalize` report (its JSON, read): each training cell
-    by its misses (trials − successes). Held-out cells (and those whose mirror is held out) are no
-    training cells and get none, so a focus never shows a held-out composition."""
-    rows = report.get("cells") if isinstance(report, Mapping) else None
-    if not isinstance(rows, list):
-        raise ValueError("not a `delock generalize` report: no list of cells")
+def focus_weights(*reports: Mapping) -> tuple[tuple[str, float], ...]:
+    """Contrast-cell weights from one or more `delock generalize` reports (their JSON, read): each
+    training cell by its misses (trials − successes), summed over the reports, so a cell that several
+    runs miss weighs more than one that one run missed by chance. Held-out cells (and those whose
+    mirror is held out) are no training cells and get none, so a focus never shows a held-out
+    composition. A report on test seeds is refused: the data a generalist is trained on must not
+    be chosen by its test results."""
+    if not reports:
+        raise ValueError("a contrast focus needs at least one `delock generalize` report")
     pool = {c.name for c in _training_pool()[0]}
     known = {c.name for c in cells()}
     weights: dict[str, float] = {}
-    for row in rows:
-        name = row.get("cell")
-        if name not in known:
-            raise ValueError(f"the report names cell {name!r}, which this grammar does not build")
-        misses = int(row["trials"]) - int(row["successes"])
-        if name in pool and misses > 0:
-            weights[name] = weights.get(name, 0.0) + float(misses)
+    for report in reports:
+        rows = report.get("cells") if isinstance(report, Mapping) else None
+        if not isinstance(rows, list):
+            raise ValueError("not a `delock generalize` report: no list of cells")
+        if report.get("split") == "test":
+            raise ValueError("a contrast focus from a report on test seeds would choose training data by "
+                             "test results: evaluate with --split validation for a focus")
+        for row in rows:
+            name = row.get("cell")
+            if name not in known:
+                raise ValueError(f"the report names cell {name!r}, which this grammar does not build")
+            misses = int(row["trials"]) - int(row["successes"])
+            if name in pool and misses > 0:
+                weights[name] = weights.get(name, 0.0) + float(misses)
     if not weights:
         raise ValueError("the report has no training cell with a miss: nothing to focus on")
     return tuple(sorted(weights.items()))
