@@ -90,6 +90,27 @@ def test_save_load_roundtrip_is_atomic(t2, tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["ds"]
 
 
+def test_a_mappable_dataset_loads_mapped_read_only_and_the_same(t2, tmp_path):
+    path = t2.save(tmp_path / "ds", mappable=True)
+    assert sorted(p.name for p in path.iterdir()) == ["arrays", "manifest.json"]
+    for mmap in (False, True):
+        back = DemoDataset.load(path, mmap=mmap)
+        assert back.episodes == t2.episodes and list(back._arrays()) == list(t2._arrays())
+        assert all(np.array_equal(a, b, equal_nan=True) for a, b in zip(t2._arrays().values(), back._arrays().values()))
+        assert all(isinstance(a, np.memmap) == mmap for a in back._arrays().values())
+    assert not back.state.flags.writeable  # mapped read-only: a shared copy nobody can change
+    batch = back.sample_batch(np.random.default_rng(0), 4)
+    assert batch["images"][next(iter(batch["images"]))].flags.writeable  # a batch is its own copy
+    with pytest.raises(ValueError, match="cannot be mapped"):
+        DemoDataset.load(t2.save(tmp_path / "packed"), mmap=True)
+    (path / "arrays" / "state.npy").write_bytes(b"\x93NUMPY broken")
+    with pytest.raises(ValueError, match="arrays/state.npy is corrupt"):
+        DemoDataset.load(path, mmap=True)
+    (path / "arrays" / "state.npy").unlink()
+    with pytest.raises(ValueError, match="'state' is missing from arrays/"):
+        DemoDataset.load(path)
+
+
 def test_load_errors_are_clear(t2, tmp_path):
     with pytest.raises(FileNotFoundError, match="no dataset directory"):
         DemoDataset.load(tmp_path / "missing")

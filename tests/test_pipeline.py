@@ -141,16 +141,23 @@ def test_pretrain_on_tabletop_trains_the_grounding_head(tmp_path):
 
 
 def test_pretrain_on_two_processes_writes_one_model_and_one_log(tmp_path):
-    """`--processes 2` launches two data-parallel processes; the main one alone writes."""
+    """`--processes 2` launches two data-parallel processes on one mapped copy of the demos (removed
+    afterwards): the demos one process would train on; the main one alone writes."""
     from delock.cli import main
 
-    main(["pretrain", "--episodes", "4", "--steps", "4", "--batch-size", "4", "--warmup-steps", "1",
-          "--size", "debug", "--processes", "2", "--out", str(tmp_path / "g")])
+    args = ["pretrain", "--episodes", "4", "--steps", "4", "--batch-size", "4", "--warmup-steps", "1", "--size", "debug"]
+    main([*args, "--processes", "2", "--out", str(tmp_path / "g")])
     meta = json.loads((tmp_path / "g" / "model" / "metadata.json").read_text())
     assert meta["processes"] == 2 and meta["pretrain"]["processes"] == 2
+    assert not (tmp_path / "g" / ".frames").exists()
     rows = [json.loads(line) for line in (tmp_path / "g" / "metrics.jsonl").read_text().splitlines()]
     assert [r["step"] for r in rows] == [4]  # log_every 50: the last step only, written once
-    assert TinyVLA.from_pretrained(tmp_path / "g" / "model").cfg.grounding_dim == 4
+    two = TinyVLA.from_pretrained(tmp_path / "g" / "model")
+    assert two.cfg.grounding_dim == 4
+    main([*args, "--out", str(tmp_path / "one")])
+    one = TinyVLA.from_pretrained(tmp_path / "one" / "model")
+    assert json.loads((tmp_path / "one" / "model" / "metadata.json").read_text())["frames"] == meta["frames"]
+    assert one.cfg == two.cfg  # the same demos (their words size the vocabulary); the flow noise differs by rank
 
 
 def test_pretrain_continues_from_a_checkpoint_and_refuses_another_config(tmp_path):

@@ -24,6 +24,10 @@ On disk a dataset is a directory:
                                                                fractions); NaN: held, or not in view
                                                                (privileged, for the expert's pointing loss)
 
+`save(..., mappable=True)` writes the same arrays uncompressed, one `arrays/<name>.npy` each
+(manifest "layout": "npy"), so that `load(..., mmap=True)` maps them instead of reading them:
+processes that train on one dataset then share its frames through the page cache.
+
 Frame t holds the observation before action t; both action columns describe the same command
 (absolute = ee + delta * max_step), so a model can be trained on either. Episodes are kept only
 if the expert succeeded; their seeds are >= 2**31, so evaluating on seeds below 2**31 never
@@ -210,8 +214,9 @@ class DemoDataset:
         out |= {f"goal_place_{c}": a for c, a in (self.goal_places or {}).items()}
         return out
 
-    def save(self, path: str | Path, overwrite: bool = False, compress: bool = True) -> Path:
-        """Write the dataset directory atomically (temporary directory, then rename)."""
+    def save(self, path: str | Path, overwrite: bool = False, compress: bool = True, mappable: bool = False) -> Path:
+        """Write the dataset directory atomically (temporary directory, then rename); `mappable`:
+        one uncompressed .npy per array (for `load(..., mmap=True)`) instead of data.npz."""
         path = Path(path)
         if path.exists() and not overwrite:
             raise FileExistsError(f"{path} exists; pass overwrite=True to replace it")
@@ -220,9 +225,15 @@ class DemoDataset:
         tmp.mkdir()
         try:
             arrays = self._arrays()
-            (np.savez_compressed if compress else np.savez)(tmp / "data.npz", **arrays)
+            if mappable:
+                (tmp / "arrays").mkdir()
+                for name, a in arrays.items():
+                    np.save(tmp / "arrays" / f"{name}.npy", a, allow_pickle=False)
+            else:
+                (np.savez_compressed if compress else np.savez)(tmp / "data.npz", **arrays)
             manifest = {
                 "format_version": FORMAT_VERSION,
+                "layout": "npy" if mappable else "npz",
                 "delock_version": __version__,
                 "num_frames": self.num_frames,
                 "num_episodes": self.num_episodes,
@@ -245,15 +256,16 @@ class DemoDataset:
         return path
 
     @classmethod
-    def load(cls, path: str | Path) -> "DemoDataset":
-        """Read a dataset directory written by `save`; a clear error if it is missing or corrupt."""
+    def load(cls, path: str | Path, mmap: bool = False) -> "DemoDataset":
+        """Read a dataset directory written by `save`; a clear error if it is missing or corrupt.
+        `mmap`: map a mappable dataset's arrays read-only instead of reading them (the data.npz
+        layout cannot be mapped: an error)."""
         path = Path(path)
-        manifest_path, data_path = path / "manifest.json", path / "data.npz"
+        manifest_path = path / "manifest.json"
         if not path.is_dir():
             raise FileNotFoundError(f"no dataset directory at {path}")
-        for p in (manifest_path, data_path):
-            if not p.is_file():
-                raise FileNotFoundError(f"dataset {path} is incomplete: {p.name} is missing")
+        if not manifest_path.is_file():
+            raise FileNotFoundError(f"dataset {path} is incomplete: manifest.json is missing")
         try:
             manifest = json.loads(manifest_path.read_text())
         except (json.JSONDecodeError, UnicodeDecodeError) as e:
@@ -261,15 +273,18 @@ class DemoDataset:
         if manifest.get("format_version") != FORMAT_VERSION:
             raise ValueError(f"dataset {path}: format version {manifest.get('format_version')!r}, "
                              f"this delock reads {FORMAT_VERSION}")
-        try:
-            with np.load(data_path, allow_pickle=False) as npz:
-                arrays = {k: npz[k] for k in npz.files}
-        except (zipfile.BadZipFile, EOFError, OSError, ValueError) as e:
-            raise ValueError(f"dataset {path}: data.npz is corrupt ({e})") from None
+        layout = manifest.get("layout", "npz")
+        if layout not in ("npz", "npy"):
+            raise ValueError(f"dataset {path}: unknown layout {layout!r} (npz or npy)")
+        if mmap and layout != "npy":
+            raise ValueError(f"dataset {path} is compressed (data.npz) and cannot be mapped: "
+                             "save it with mappable=True, or load it without mmap")
         expected = manifest.get("arrays", {})
+        arrays = _read_npz(path) if layout == "npz" else _read_npy(path, expected, mmap)
+        source = "data.npz" if layout == "npz" else "arrays/"
         for name, info in expected.items():
             if name not in arrays:
-                raise ValueError(f"dataset {path}: array {name!r} is missing from data.npz")
+                raise ValueError(f"dataset {path}: array {name!r} is missing from {source}")
             a = arrays[name]
             if list(a.shape) != info["shape"] or str(a.dtype) != info["dtype"]:
                 raise ValueError(f"dataset {path}: array {name!r} is {a.dtype}{list(a.shape)}, "
@@ -288,3 +303,28 @@ class DemoDataset:
             )
         except KeyError as e:
             raise ValueError(f"dataset {path}: missing {e}") from None
+
+
+def _read_npz(path: Path) -> dict[str, np.ndarray]:
+    data_path = path / "data.npz"
+    if not data_path.is_file():
+        raise FileNotFoundError(f"dataset {path} is incomplete: data.npz is missing")
+    try:
+        with np.load(data_path, allow_pickle=False) as npz:
+            return {k: npz[k] for k in npz.files}
+    except (zipfile.BadZipFile, EOFError, OSError, ValueError) as e:
+        raise ValueError(f"dataset {path}: data.npz is corrupt ({e})") from None
+
+
+def _read_npy(path: Path, expected: dict, mmap: bool) -> dict[str, np.ndarray]:
+    """The arrays the manifest names, each from arrays/<name>.npy (mapped read-only if `mmap`)."""
+    arrays = {}
+    for name in expected:
+        file = path / "arrays" / f"{name}.npy"
+        if not file.is_file():
+            continue  # reported as missing by the caller
+        try:
+            arrays[name] = np.load(file, mmap_mode="r" if mmap else None, allow_pickle=False)
+        except (EOFError, OSError, ValueError) as e:
+            raise ValueError(f"dataset {path}: arrays/{name}.npy is corrupt ({e})") from None
+    return arrays

@@ -16,9 +16,11 @@ Writes <out>/model (config.json + model.safetensors + metadata.json), the traine
 metrics.jsonl and loss.png. The shipped checkpoint in
 delock/assets/generalist was produced by this command (see docs/model_card.md).
 
-Data parallel over local processes with `--processes N` (or under `torchrun` / `accelerate
-launch`): every process generates the same demos, each trains on its share of every batch
-(delock.train), and the main process writes the outputs.
+Data parallel over local processes with `--processes N`: the demos are generated once, saved
+uncompressed under <out>/.frames (removed at the end) and mapped read-only by every process, so
+their frames are in memory once; each process trains on its share of every batch (delock.train)
+and the main process writes the outputs. Under an outside `torchrun` / `accelerate launch` every
+process generates the same demos itself.
 """
 
 from __future__ import annotations
@@ -27,6 +29,7 @@ import dataclasses
 import os
 import platform
 import re
+import shutil
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -37,6 +40,7 @@ import torch
 from delock.backends.tiny import TinyVLA, TinyVLAConfig
 from delock.backends.tiny.backend import TINY
 from delock.batches import DatasetBatches
+from delock.data import DemoDataset
 from delock.run import RunRecord
 from delock.suites.registry import DEFAULT_SUITE, SUITES, get_suite
 from delock.train import TrainConfig, plot_loss_curve, train
@@ -160,13 +164,39 @@ class PretrainConfig:
 
 
 def launch(cfg: PretrainConfig) -> Path:
-    """`run(cfg)` in cfg.processes local processes (what `torchrun --standalone` does)."""
+    """The data generated once here, then training in cfg.processes local processes (what
+    `torchrun --standalone` does) that map the same frames: one copy in memory, not one each."""
     from torch.distributed.launcher.api import LaunchConfig, elastic_launch
 
+    t0 = time.time()
+    data = generate(cfg)
+    frames = Path(cfg.out) / ".frames"
+    data.save(frames, overwrite=True, mappable=True)
+    del data  # the workers map the saved frames; this process keeps no copy
     config = LaunchConfig(min_nodes=1, max_nodes=1, nproc_per_node=cfg.processes, run_id=f"delock-pretrain-{os.getpid()}",
                           rdzv_backend="c10d", rdzv_endpoint="localhost:0", max_restarts=0, start_method="spawn")
     os.environ.setdefault("OMP_NUM_THREADS", str(cfg.threads))
-    return elastic_launch(config, run)(cfg)[0]
+    try:
+        return elastic_launch(config, train_on_frames)(cfg, frames, time.time() - t0, t0)[0]
+    finally:
+        shutil.rmtree(frames, ignore_errors=True)
+
+
+def train_on_frames(cfg: PretrainConfig, frames: Path, t_data: float, t0: float) -> Path:
+    """One training process of `launch`: the frames mapped read-only, shared with the others."""
+    return pretrain_on(cfg, DemoDataset.load(frames, mmap=True), t_data, t0)
+
+
+def generate(cfg: PretrainConfig):
+    """The suite's pre-training episodes that cfg asks for."""
+    suite = get_suite(cfg.suite)
+    options = {field: getattr(cfg, option) for option, field in suite.pretrain_options.items()}
+    suite_config = suite.config(image_size=cfg.image_size, action_repr=cfg.action_repr, sim_workers=cfg.sim_workers,
+                                **options)
+    print(f"generating {cfg.episodes} {cfg.suite} pre-training episodes (seed {cfg.data_seed}) ...")
+    data = suite.generate_demos("pretrain", cfg.episodes, cfg.data_seed, suite_config)
+    print(f"  {data.num_frames} frames")
+    return data
 
 
 def vocabulary(prompts) -> tuple[str, ...]:
@@ -245,19 +275,18 @@ def _jsonable(value):
 def run(cfg: PretrainConfig) -> Path:
     if cfg.processes > 1 and "WORLD_SIZE" not in os.environ:
         return launch(cfg)
+    t0 = time.time()
+    data = generate(cfg)
+    return pretrain_on(cfg, data, time.time() - t0, t0)
+
+
+def pretrain_on(cfg: PretrainConfig, data, t_data: float, t0: float) -> Path:
+    """Train the generalist cfg describes on `data` (generated from cfg, `t_data` seconds of the
+    run that started at `t0`) and save it with its run record."""
     from accelerate import PartialState
 
     torch.set_num_threads(cfg.threads)
     torch.manual_seed(cfg.seed)
-    t0 = time.time()
-    suite = get_suite(cfg.suite)
-    options = {field: getattr(cfg, option) for option, field in suite.pretrain_options.items()}
-    suite_config = suite.config(image_size=cfg.image_size, action_repr=cfg.action_repr, sim_workers=cfg.sim_workers,
-                                **options)
-    print(f"generating {cfg.episodes} {cfg.suite} pre-training episodes (seed {cfg.data_seed}) ...")
-    data = suite.generate_demos("pretrain", cfg.episodes, cfg.data_seed, suite_config)
-    t_data = time.time() - t0
-    print(f"  {data.num_frames} frames in {t_data:.0f}s")
     words = vocabulary(data.prompts)
     grounded = cfg.grounding_weight > 0 and data.grounding is not None
     if cfg.grounding_weight > 0 and not grounded:
