@@ -15,9 +15,13 @@ nothing within twice the radius), never reached, dropped (grasped; the goal neve
     python experiments/grasp_failures.py --cells "kind:same colour:ball>cup" --split validation
 
 A trace line reads `step:distance` to the goal's object, then `o` hand open, `C` closed, `H` holding it.
-Two more columns: trials whose hand ever closed on nothing (and how many of them still succeeded:
-recoveries), and where the first close landed, the distance from the goal object's centre
-(median / 90th percentile / largest over the trials that grasped the goal with that close).
+Three more columns: trials whose hand ever closed on nothing (and how many of them still
+succeeded: recoveries); where the first close landed, the distance from the goal object's centre
+(median / 90th percentile / largest over the trials that grasped the goal with that close); and,
+over the trials whose first close missed the goal (grasped nothing or another object), where it
+lay along the line from the goal's centre to the nearest other object's (`GraspWatch.first_close_toward`: 0 the goal, 0.5
+halfway, 1 the other), as the median and how many lay between 0.25 and 0.75 (a blend of the two
+places rather than a miss beside the goal).
 """
 
 from __future__ import annotations
@@ -61,8 +65,8 @@ def main() -> None:
     modes = [m for m in FAILURE_MODES if m != "door"]
     print(f"checkpoint {args.checkpoint}, {args.trials} {args.split} trials per condition, "
           f"noise scale {cfg.noise_scale_for('tabletop'):g}\n")
-    print("| task | condition | success | " + " | ".join(modes) + " | closed on nothing (recovered) | first close on the goal: median / p90 / max |")
-    print("|---|---|---|" + "---|" * (len(modes) + 2))
+    print("| task | condition | success | " + " | ".join(modes) + " | closed on nothing (recovered) | first close on the goal: median / p90 / max | first close off the goal, toward the nearest other: median; between |")
+    print("|---|---|---|" + "---|" * (len(modes) + 3))
     for task in args.tasks:
         guidance = GuidanceConfig(scale=1.0, negative_prompts=(TASKS[task].train_prompt,))
         policy = model_policy(model, guidance, cfg.flow_steps, cfg.noise_seed, cfg.noise_scale_for("tabletop"))
@@ -79,8 +83,11 @@ def print_row(label: str, watch: GraspWatch, successes, modes, trace: int) -> No
     nothing = watch.closed_on_nothing
     hit = watch.first_close[watch.first_close_grasped]
     landing = " / ".join(f"{q:.3f}" for q in np.quantile(hit, [0.5, 0.9, 1.0])) if hit.size else "—"
+    t = watch.first_close_toward[~np.isnan(watch.first_close) & ~watch.first_close_grasped]
+    t = t[~np.isnan(t)]
+    blend = f"{np.median(t):.2f}; {((t >= 0.25) & (t <= 0.75)).sum()} of {t.size}" if t.size else "—"
     print(f"| {label} | {c[None]}/{len(per_trial)} | " + " | ".join(str(c[m]) for m in modes)
-          + f" | {nothing.sum()} ({(nothing & ok).sum()}) | {landing} |", flush=True)
+          + f" | {nothing.sum()} ({(nothing & ok).sum()}) | {landing} | {blend} |", flush=True)
     failed = [i for i, m in enumerate(per_trial) if m is not None][:trace]
     for i in failed:
         steps = [f"{t}:{d[i]:.2f}{'C' if closed[i] else 'o'}{'H' if held[i] else ''}"
@@ -106,8 +113,8 @@ def cells_table(args) -> None:
     policy, suite = checkpoint_policy(Path(args.checkpoint), cfg)
     modes = [m for m in FAILURE_MODES if m != "door"]
     print(f"checkpoint {args.checkpoint}, {args.trials} {args.split} trials per cell\n")
-    print("| cell | success | " + " | ".join(modes) + " | closed on nothing (recovered) | first close on the goal: median / p90 / max |")
-    print("|---|---|" + "---|" * (len(modes) + 2))
+    print("| cell | success | " + " | ".join(modes) + " | closed on nothing (recovered) | first close on the goal: median / p90 / max | first close off the goal, toward the nearest other: median; between |")
+    print("|---|---|" + "---|" * (len(modes) + 3))
     for name in names:
         watch = GraspWatch(trace=args.trace > 0)
         (result,) = evaluate_cells(policy, [by_name[name]], args.trials, suite, cfg, batch=args.trials,

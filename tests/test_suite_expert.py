@@ -182,6 +182,7 @@ def test_failure_modes_name_what_the_gripper_did():
     radius = expert.env.obj_radius[expert.rows, expert.obj]
     assert expert.first_close_grasped.all() and not expert.closed_on_nothing.any()
     assert (expert.first_close <= radius / 3 + 0.02).all() and (expert.first_close > 0).any()
+    assert np.nanmax(np.abs(expert.first_close_toward)) < 0.25  # beside its goal, nowhere near the other object
     assert set(modes("T4", grip=1.0)) <= {"never reached", "closed short"}  # closed from the first step, on nothing
     assert watches[-1].closed_on_nothing.all() and not watches[-1].first_close_grasped.any()
     assert set(modes("T4", grip=-1.0)) == {"passed over"}             # reaches every object, never closes
@@ -191,3 +192,12 @@ def test_failure_modes_name_what_the_gripper_did():
     assert set(modes("T8", trials=4, grip=-1.0)) == {"door"}
     with pytest.raises(RuntimeError, match="not observed"):
         GraspWatch().modes([False])
+
+
+def test_a_close_between_two_objects_reads_halfway_toward_the_other():
+    from delock.suites.tabletop.failures import toward
+
+    goal, other = np.array([[0.0, 0.0], [1.0, 1.0]]), np.array([[1.0, 0.0], [1.0, 3.0]])
+    point = np.array([[0.5, 0.2], [1.0, 1.0]])
+    np.testing.assert_allclose(toward(goal, other, point, np.array([True, True])), [0.5, 0.0])
+    assert np.isnan(toward(goal, other, point, np.array([True, False]))[1])

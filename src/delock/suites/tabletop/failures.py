@@ -31,7 +31,10 @@ class GraspWatch:
     that step) when the hand first closed (NaN if it never did: how precisely grasps land),
     `first_close_grasped`, whether that close grasped the goal's object, and `closed_on_nothing`,
     whether the hand ever closed on nothing (a success with it is a recovery: the policy opened
-    and tried again). With `trace=True` it keeps, per step of the last rollout, the
+    and tried again), and `first_close_toward`, where that first close lay along the line from
+    the goal object's centre to the nearest other object's (0 at the goal, 0.5 halfway, 1 at the
+    other; NaN without another object or a close): a close between two look-alikes reads near
+    0.5, one beside the goal near 0. With `trace=True` it keeps, per step of the last rollout, the
     end-effector's distance to that object (NaN once an episode ended), whether the hand is
     closed and whether it holds the object, for reading single trials."""
 
@@ -50,6 +53,8 @@ class GraspWatch:
             self.first_close = np.full(n, np.nan)
             self.closed_on_nothing, self.first_close_grasped = np.zeros(n, dtype=bool), np.zeros(n, dtype=bool)
             self.obj_before = env.obj_pos[self.rows, self.obj].copy()
+            self.other = nearest_other(env, self.obj)
+            self.first_close_toward = np.full(n, np.nan)
             if self.trace is not None:
                 self.trace.clear()
             return
@@ -59,6 +64,8 @@ class GraspWatch:
         d_before = np.linalg.norm(self.obj_before - env.ee, axis=-1)
         first = closes & np.isnan(self.first_close)
         self.first_close = np.where(first, d_before, self.first_close)
+        self.first_close_toward = np.where(first, toward(self.obj_before, env.obj_pos[self.rows, self.other], env.ee,
+                                                         self.other >= 0), self.first_close_toward)
         self.first_close_grasped |= first & (env.held_obj == obj)
         self.closed_on_nothing |= closes & (env.held_obj < 0)
         self.obj_before = env.obj_pos[self.rows, obj].copy()
@@ -94,3 +101,20 @@ class GraspWatch:
             else:
                 out.append("never reached")
         return out
+
+
+def nearest_other(env: TabletopEnv, goal: np.ndarray) -> np.ndarray:
+    """Per episode, the index of the present object nearest the goal object (-1: none)."""
+    rows = np.arange(env.num_envs)
+    d = np.linalg.norm(env.obj_pos - env.obj_pos[rows, goal][:, None], axis=-1)
+    d[~env.obj_present.astype(bool)] = np.inf
+    d[rows, goal] = np.inf
+    return np.where(np.isfinite(d).any(axis=1), d.argmin(axis=1), -1)
+
+
+def toward(goal: np.ndarray, other: np.ndarray, point: np.ndarray, valid: np.ndarray) -> np.ndarray:
+    """Where `point` projects on the line goal → other: 0 at the goal, 1 at the other (NaN where
+    not `valid`). Pure: (n, 2) arrays in, (n,) out."""
+    axis = other - goal
+    length2 = np.maximum((axis * axis).sum(axis=-1), 1e-12)
+    return np.where(valid, ((point - goal) * axis).sum(axis=-1) / length2, np.nan)
