@@ -28,7 +28,7 @@ import numpy as np
 import torch
 
 from delock.evaluate import EvalConfig
-from delock.generalize import checkpoint_policy, evaluate_cells
+from delock.generalize import checkpoint_policy, evaluate_cells, under_the_bar
 from delock.run import checkpoint_record
 from delock.suites.tabletop.generalize import cells
 
@@ -80,8 +80,7 @@ def main() -> None:
     by_name = {c.name: c for c in cells()}
     if args.below:
         report = json.loads(Path(args.below).read_text())
-        under = [r["cell"] for r in report["cells"] if r["rate"] < report["bar"]]
-        controls = [r["cell"] for r in report["cells"] if r["successes"] == r["trials"]][:len(under)]
+        under, controls = under_the_bar(report)
         names = [(n, "under") for n in under] + [(n, "control") for n in controls]
     elif args.cells:
         names = [(n, "") for n in args.cells]

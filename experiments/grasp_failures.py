@@ -98,13 +98,13 @@ def print_row(label: str, watch: GraspWatch, successes, modes, trace: int) -> No
 def cells_table(args) -> None:
     """The same table over `delock generalize` cells: each cell's trials, on its own scenes and seeds,
     as one rollout (the successes equal generalize's at the same trials and split)."""
-    from delock.generalize import checkpoint_policy, evaluate_cells
+    from delock.generalize import checkpoint_policy, evaluate_cells, under_the_bar
     from delock.suites.tabletop.generalize import cells
 
     names = list(args.cells or [])
     if args.below:
         report = json.loads(Path(args.below).read_text())
-        names += [c["cell"] for c in report["cells"] if c["rate"] < report["bar"]]
+        names += under_the_bar(report)[0]
     by_name = {c.name: c for c in cells()}
     unknown = [n for n in names if n not in by_name]
     if unknown:

@@ -25,7 +25,7 @@ import numpy as np
 import torch
 
 from delock.evaluate import EvalConfig
-from delock.generalize import checkpoint_policy, evaluate_cells
+from delock.generalize import checkpoint_policy, evaluate_cells, under_the_bar
 from delock.suites.tabletop.generalize import cell_scene, cells, scene_rng
 
 BINS = (0.0, 0.3, 0.4, 0.5, 0.7, np.inf)
@@ -64,10 +64,9 @@ def main() -> None:
     torch.set_num_threads(1)
     by_name = {c.name: c for c in cells()}
     report = json.loads(Path(args.below).read_text())
-    pairs = ("colour", "kind")  # the attributes whose scenes are two objects and a fixture
-    rows = [r for r in report["cells"] if r["attribute"] in pairs]
-    groups = {"under the bar": [r["cell"] for r in rows if r["rate"] < report["bar"]]}
-    groups["30/30 controls"] = [r["cell"] for r in rows if r["successes"] == r["trials"]][:len(groups["under the bar"])]
+    # colour and kind: the attributes whose scenes are two objects and a fixture
+    under, controls = under_the_bar(report, ("colour", "kind"))
+    groups = {"under the bar": under, "30/30 controls": controls}
     cfg = EvalConfig(trials=args.trials, split=args.split)
     policy, suite = checkpoint_policy(Path(args.checkpoint) if args.checkpoint else None, cfg)
     edges = [f"{lo:.1f}–{hi:.1f}" if np.isfinite(hi) else f"≥ {lo:.1f}" for lo, hi in zip(BINS[:-1], BINS[1:])]

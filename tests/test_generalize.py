@@ -283,3 +283,16 @@ def test_a_focus_over_several_reports_sums_their_misses_and_refuses_test_seeds(t
     test_path.write_text(json.dumps(b | {"split": "test"}))
     with pytest.raises(ValueError, match="test seeds"):
         SuiteConfig(pretrain_contrast=0.5, pretrain_focus=(paths[0], test_path))
+
+
+def test_under_the_bar_names_a_reports_misses_and_as_many_perfect_cells():
+    from delock.generalize import under_the_bar
+
+    def cell(name, attribute, successes):
+        return {"cell": name, "attribute": attribute, "successes": successes, "trials": 30, "rate": successes / 30}
+
+    report = {"bar": 0.85, "cells": [cell("a", "colour", 30), cell("b", "colour", 20), cell("c", "side", 25),
+                                     cell("d", "kind", 30), cell("e", "side", 30), cell("f", "kind", 28)]}
+    assert under_the_bar(report) == (["b", "c"], ["a", "d"])           # 28/30 is no control
+    assert under_the_bar(report, ("colour", "kind")) == (["b"], ["a"])
+    assert under_the_bar({"bar": 0.85, "cells": [cell("a", "colour", 30)]}) == ([], [])

@@ -110,6 +110,15 @@ def confusion(results: list[CellResult]) -> dict:
             "counts": [[int(rows[v][col]) for col in cols] for v in sorted(rows)]}
 
 
+def under_the_bar(report: dict, attributes: tuple[str, ...] | None = None) -> tuple[list[str], list[str]]:
+    """A `delock generalize` report's cells under its bar and as many cells that succeeded in
+    every trial (controls for them), in the report's order; only `attributes`' cells if given."""
+    rows = [r for r in report["cells"] if attributes is None or r["attribute"] in attributes]
+    under = [r["cell"] for r in rows if r["rate"] < report["bar"]]
+    controls = [r["cell"] for r in rows if r["successes"] == r["trials"]][:len(under)]
+    return under, controls
+
+
 def _attribute_summary(results: list[CellResult], bar: float) -> dict:
     rates = [r.rate for r in results]
     low = min(results, key=lambda r: r.rate)
