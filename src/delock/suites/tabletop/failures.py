@@ -64,8 +64,9 @@ class GraspWatch:
         d_before = np.linalg.norm(self.obj_before - env.ee, axis=-1)
         first = closes & np.isnan(self.first_close)
         self.first_close = np.where(first, d_before, self.first_close)
-        self.first_close_toward = np.where(first, toward(self.obj_before, env.obj_pos[self.rows, self.other], env.ee,
-                                                         self.other >= 0), self.first_close_toward)
+        if first.any():  # once per episode: not on every step
+            self.first_close_toward = np.where(first, toward(self.obj_before, env.obj_pos[self.rows, self.other], env.ee,
+                                                             self.other >= 0), self.first_close_toward)
         self.first_close_grasped |= first & (env.held_obj == obj)
         self.closed_on_nothing |= closes & (env.held_obj < 0)
         self.obj_before = env.obj_pos[self.rows, obj].copy()
