@@ -160,6 +160,33 @@ def test_contrast_scenes_are_contrast_pairs_of_training_cells():
     assert 0.1 < sum(sc.family == "contrast" for sc in mixed) / len(mixed) < 0.4  # half the broad half
 
 
+def test_distractor_pairs_name_another_object_of_the_same_crowded_scene():
+    from delock.suites.tabletop.env import _seed_rng
+    from delock.suites.tabletop.generalize import contrast_scene, name_object
+    from delock.suites.tabletop.pretrain import broad_mix
+    from delock.suites.tabletop.scene import describe
+
+    only = {"distractors": 1.0}
+    # a distractor cell is its own mirror: without the option its two instructions are one scene twice
+    for s in range(50):
+        assert contrast_scene(_seed_rng(s), 0, only) == contrast_scene(_seed_rng(s), 1, only)
+    for s in range(200):
+        a, b = (contrast_scene(_seed_rng(s), v, only, distractor_pairs=True) for v in (0, 1))
+        assert [(o.kind, o.colour, o.pos) for o in a.objects] == [(o.kind, o.colour, o.pos) for o in b.objects]
+        assert (a.goal.obj, b.goal.obj) == (0, 1) and a.prompt != b.prompt and a.fixtures == b.fixtures
+        named = b.objects[b.goal.obj]
+        assert describe(named.kind, named.colour) in b.prompt and named.label == "target"
+        assert [o.label for o in b.objects].count("target") == 1
+        # the noun phrase names one object alone
+        assert sum(describe(o.kind, o.colour) == describe(named.kind, named.colour) for o in b.objects) == 1
+    assert broad_mix("crowded").distractor_pairs and not broad_mix("shapes").distractor_pairs
+    with pytest.raises(ValueError, match="distractor scene"):
+        name_object(contrast_scene(_seed_rng(0), 0, {"colour": 1.0}), 1)
+    crowded = Cell("distractors", "any", "target", "2")
+    with pytest.raises(ValueError, match="object 7 of a scene with 3"):
+        name_object(cell_scene(crowded, scene_rng(crowded, 0)), 7)
+
+
 def test_a_cell_and_its_mirror_draw_the_same_layout():
     for cell in cells():
         if cell.attribute == "distractors":

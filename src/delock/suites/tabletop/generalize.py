@@ -177,16 +177,34 @@ def draw_training_cell(rng: np.random.Generator, weights: Mapping[str, float] | 
 
 
 def contrast_scene(rng: np.random.Generator, variant: int = 0, weights: Mapping[str, float] | None = None,
-                   focus: tuple[tuple[str, float], ...] = (), focus_share: float = 0.0) -> Scene:
+                   focus: tuple[tuple[str, float], ...] = (), focus_share: float = 0.0,
+                   distractor_pairs: bool = False) -> Scene:
     """A pre-training scene of a random training cell (`draw_training_cell`); odd variants instruct
     the look-alike instead (its mirror cell draws the same layout: a contrast pair, only the words
-    tell the two apart)."""
+    tell the two apart). A distractor cell is its own mirror, so its variants are one scene twice;
+    with `distractor_pairs` variant v names the scene's object v mod n instead (`name_object`)."""
     for _ in range(100):  # a kind or distractor cell may draw a held-out kind × colour: draw again
         cell = draw_training_cell(rng, weights, focus, focus_share)
         scene = cell_scene(mirror(cell) if variant % 2 else cell, rng)
+        if distractor_pairs and cell.attribute == "distractors":
+            scene = name_object(scene, variant % len(scene.objects))
         if not shows_held_out(scene):  # the mirror has the same things, so both variants agree
             return replace(scene, family="contrast")
     raise RuntimeError("100 contrast scenes in a row showed a held-out composition")
+
+
+def name_object(scene: Scene, k: int) -> Scene:
+    """A distractor scene with its object `k` instructed (and labelled the target) instead of object 0:
+    the same layout, another object named. Its objects are distinct kind × colour pairs, so each
+    one's noun phrase names it alone; a held-out kind × colour is in the scene whichever is named."""
+    if scene.family != "generalize/distractors":
+        raise ValueError(f"name_object needs a distractor scene, got family {scene.family!r}")
+    if not 0 <= k < len(scene.objects):
+        raise ValueError(f"object {k} of a scene with {len(scene.objects)} objects")
+    objects = tuple(replace(o, label="target" if i == k else "distractor") for i, o in enumerate(scene.objects))
+    named = scene.objects[k]
+    return replace(scene, objects=objects, prompt=grammar.place(describe(named.kind, named.colour), scene.fixtures[0].kind),
+                   goal=replace(scene.goal, obj=k))
 
 
 def _pairs(values) -> list[tuple[str, str]]:

@@ -43,11 +43,15 @@ class BroadMix:
     contrast_weights: each attribute's share of the contrast scenes (`SuiteConfig.
         pretrain_contrast`), a cell then drawn uniformly within it; None draws uniformly over all
         training cells, so the attributes with most cells (colour: 150 of 330) dominate.
+    distractor_pairs: a contrast scene of a distractor cell names another of its objects under its
+        second instruction (`generalize.contrast_scene`); False records it twice under one
+        instruction, as every generalist up to v7zl saw it (their data stay byte-identical).
     """
 
     bare_share: float = 0.3
     place_max_objects: int = 4
     contrast_weights: Mapping[str, float] | None = None
+    distractor_pairs: bool = False
 
     def __post_init__(self) -> None:
         from delock.suites.tabletop.generalize import ATTRIBUTES, MAX_DISTRACTORS
@@ -79,6 +83,12 @@ BROAD_MIXES: Mapping[str, BroadMix] = MappingProxyType({
     # alone) and door labels
     "shapes": BroadMix(bare_share=0.6, place_max_objects=5, contrast_weights={
         "colour": 0.2, "kind": 0.4, "side": 0.08, "height": 0.02, "order": 0.05, "label": 0.15, "distractors": 0.1,
+    }),
+    # shapes with real contrast pairs in crowded scenes (each of a distractor scene's two
+    # instructions names another object) and half again their share: the cells with three and four
+    # distractors were the lowest of v7zl and v7zl1 on validation at 100 trials (80-84%)
+    "crowded": BroadMix(bare_share=0.6, place_max_objects=5, distractor_pairs=True, contrast_weights={
+        "colour": 0.2, "kind": 0.4, "side": 0.08, "height": 0.02, "order": 0.05, "label": 0.15, "distractors": 0.15,
     }),
     # a stage-1 mix: colour keeps most of its uniform share (v7f, shapes from scratch, lost 40 colour
     # cells) while colourable kinds are named bare beside same-colour look-alikes from the start
@@ -250,7 +260,7 @@ def _draw(rng: np.random.Generator, task_mix: float, variant: int, contrast: flo
     if contrast > 0 and rng.random() < contrast:  # no draw at 0: earlier pre-training data stay as they were
         from delock.suites.tabletop.generalize import contrast_scene
 
-        return contrast_scene(rng, variant, mix.contrast_weights, focus, focus_share)
+        return contrast_scene(rng, variant, mix.contrast_weights, focus, focus_share, mix.distractor_pairs)
     names = list(FAMILIES)
     weights = np.array([FAMILIES[n][1] for n in names])
     name = names[int(rng.choice(len(names), p=weights / weights.sum()))]
