@@ -187,6 +187,32 @@ def test_distractor_pairs_name_another_object_of_the_same_crowded_scene():
         name_object(cell_scene(crowded, scene_rng(crowded, 0)), 7)
 
 
+def test_kind_colour_share_names_the_shared_colour_in_both_variants_of_a_kind_pair():
+    from delock.suites.tabletop.env import _seed_rng
+    from delock.suites.tabletop.generalize import contrast_scene
+    from delock.suites.tabletop.pretrain import BroadMix, broad_mix
+    from delock.suites.tabletop.world import KINDS
+
+    only = {"kind": 1.0}
+    named = both_colourable = 0
+    for s in range(300):
+        a, b = (contrast_scene(_seed_rng(s), v, only, kind_colour_share=0.5) for v in (0, 1))
+        assert [(o.kind, o.colour, o.pos) for o in a.objects] == [(o.kind, o.colour, o.pos) for o in b.objects]
+        ga, gb = a.objects[a.goal.obj], b.objects[b.goal.obj]
+        assert ga.kind != gb.kind and ga.kind in a.prompt and gb.kind in b.prompt
+        says = [g.colour is not None and f"{g.colour} {g.kind}" in sc.prompt for g, sc in ((ga, a), (gb, b))]
+        if KINDS[ga.kind].colourable and KINDS[gb.kind].colourable:
+            both_colourable += 1
+            assert says[0] == says[1]  # one draw for the pair: both name the colour, or neither
+            named += says[0]
+        bare = contrast_scene(_seed_rng(s), 0, only)  # without the share: the bare kind, as before
+        assert bare.prompt.split()[1] == bare.objects[bare.goal.obj].kind.split()[0]
+    assert 0.35 < named / both_colourable < 0.65
+    assert broad_mix("named_kinds").kind_colour_share == 0.5 and broad_mix("shapes").kind_colour_share == 0.0
+    with pytest.raises(ValueError, match="kind_colour_share"):
+        BroadMix(kind_colour_share=1.5)
+
+
 def test_a_cell_and_its_mirror_draw_the_same_layout():
     for cell in cells():
         if cell.attribute == "distractors":

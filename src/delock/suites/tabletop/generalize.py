@@ -178,16 +178,23 @@ def draw_training_cell(rng: np.random.Generator, weights: Mapping[str, float] | 
 
 def contrast_scene(rng: np.random.Generator, variant: int = 0, weights: Mapping[str, float] | None = None,
                    focus: tuple[tuple[str, float], ...] = (), focus_share: float = 0.0,
-                   distractor_pairs: bool = False) -> Scene:
+                   distractor_pairs: bool = False, kind_colour_share: float = 0.0) -> Scene:
     """A pre-training scene of a random training cell (`draw_training_cell`); odd variants instruct
     the look-alike instead (its mirror cell draws the same layout: a contrast pair, only the words
     tell the two apart). A distractor cell is its own mirror, so its variants are one scene twice;
-    with `distractor_pairs` variant v names the scene's object v mod n instead (`name_object`)."""
+    with `distractor_pairs` variant v names the scene's object v mod n instead (`name_object`).
+    A kind cell names the bare kind beside a same-coloured other kind; with `kind_colour_share`
+    that share of its scenes names the colour too ("red ball" beside a red cup: the colour word
+    true of both, only the kind word tells them apart; both variants draw the same choice)."""
     for _ in range(100):  # a kind or distractor cell may draw a held-out kind × colour: draw again
         cell = draw_training_cell(rng, weights, focus, focus_share)
         scene = cell_scene(mirror(cell) if variant % 2 else cell, rng)
         if distractor_pairs and cell.attribute == "distractors":
             scene = name_object(scene, variant % len(scene.objects))
+        # no draw at 0: earlier pre-training data stay as they were
+        if kind_colour_share > 0 and cell.attribute == "kind" and rng.random() < kind_colour_share:
+            named = scene.objects[scene.goal.obj]
+            scene = replace(scene, prompt=grammar.place(describe(named.kind, named.colour), scene.fixtures[0].kind))
         if not shows_held_out(scene):  # the mirror has the same things, so both variants agree
             return replace(scene, family="contrast")
     raise RuntimeError("100 contrast scenes in a row showed a held-out composition")

@@ -46,15 +46,20 @@ class BroadMix:
     distractor_pairs: a contrast scene of a distractor cell names another of its objects under its
         second instruction (`generalize.contrast_scene`); False records it twice under one
         instruction, as every generalist up to v7zl saw it (their data stay byte-identical).
+    kind_colour_share: the share of kind-cell contrast scenes whose prompt names the colour with
+        the kind ("put red ball on plate" beside a red cup); 0 names the bare kind, as up to v7zm.
     """
 
     bare_share: float = 0.3
     place_max_objects: int = 4
     contrast_weights: Mapping[str, float] | None = None
     distractor_pairs: bool = False
+    kind_colour_share: float = 0.0
 
     def __post_init__(self) -> None:
         from delock.suites.tabletop.generalize import ATTRIBUTES, MAX_DISTRACTORS
+        if not 0.0 <= self.kind_colour_share <= 1.0:
+            raise ValueError(f"kind_colour_share must be in [0, 1], got {self.kind_colour_share!r}")
 
         if not 0.0 <= self.bare_share <= 1.0:
             raise ValueError(f"bare_share must be in [0, 1], got {self.bare_share!r}")
@@ -89,6 +94,12 @@ BROAD_MIXES: Mapping[str, BroadMix] = MappingProxyType({
     # distractors were the lowest of v7zl and v7zl1 on validation at 100 trials (80-84%)
     "crowded": BroadMix(bare_share=0.6, place_max_objects=5, distractor_pairs=True, contrast_weights={
         "colour": 0.2, "kind": 0.4, "side": 0.08, "height": 0.02, "order": 0.05, "label": 0.15, "distractors": 0.15,
+    }),
+    # shapes with half the kind contrast scenes naming the colour too ("red ball" beside a red cup):
+    # in v7zl's and v7zm's crowded validation scenes a target with a same-coloured distractor of
+    # another kind, named by colour and kind, succeeded in 23-33% of trials, without one in 94-97%
+    "named_kinds": BroadMix(bare_share=0.6, place_max_objects=5, kind_colour_share=0.5, contrast_weights={
+        "colour": 0.2, "kind": 0.4, "side": 0.08, "height": 0.02, "order": 0.05, "label": 0.15, "distractors": 0.1,
     }),
     # a stage-1 mix: colour keeps most of its uniform share (v7f, shapes from scratch, lost 40 colour
     # cells) while colourable kinds are named bare beside same-colour look-alikes from the start
@@ -260,7 +271,8 @@ def _draw(rng: np.random.Generator, task_mix: float, variant: int, contrast: flo
     if contrast > 0 and rng.random() < contrast:  # no draw at 0: earlier pre-training data stay as they were
         from delock.suites.tabletop.generalize import contrast_scene
 
-        return contrast_scene(rng, variant, mix.contrast_weights, focus, focus_share, mix.distractor_pairs)
+        return contrast_scene(rng, variant, mix.contrast_weights, focus, focus_share, mix.distractor_pairs,
+                              mix.kind_colour_share)
     names = list(FAMILIES)
     weights = np.array([FAMILIES[n][1] for n in names])
     name = names[int(rng.choice(len(names), p=weights / weights.sum()))]
