@@ -58,11 +58,11 @@ class BroadMix:
 
     def __post_init__(self) -> None:
         from delock.suites.tabletop.generalize import ATTRIBUTES, MAX_DISTRACTORS
-        if not 0.0 <= self.kind_colour_share <= 1.0:
-            raise ValueError(f"kind_colour_share must be in [0, 1], got {self.kind_colour_share!r}")
 
         if not 0.0 <= self.bare_share <= 1.0:
             raise ValueError(f"bare_share must be in [0, 1], got {self.bare_share!r}")
+        if not 0.0 <= self.kind_colour_share <= 1.0:
+            raise ValueError(f"kind_colour_share must be in [0, 1], got {self.kind_colour_share!r}")
         if not 1 <= self.place_max_objects <= MAX_DISTRACTORS + 1:
             raise ValueError(f"place_max_objects must be in [1, {MAX_DISTRACTORS + 1}], got {self.place_max_objects!r}")
         if self.contrast_weights is not None:
@@ -91,13 +91,15 @@ BROAD_MIXES: Mapping[str, BroadMix] = MappingProxyType({
     }),
     # shapes with real contrast pairs in crowded scenes (each of a distractor scene's two
     # instructions names another object) and half again their share: the cells with three and four
-    # distractors were the lowest of v7zl and v7zl1 on validation at 100 trials (80-84%)
+    # distractors were the lowest of v7zl and v7zl1 on validation at 100 trials (80-84%); v7zm:
+    # they did not move (docs/model_card.md, "Read at 100 trials")
     "crowded": BroadMix(bare_share=0.6, place_max_objects=5, distractor_pairs=True, contrast_weights={
         "colour": 0.2, "kind": 0.4, "side": 0.08, "height": 0.02, "order": 0.05, "label": 0.15, "distractors": 0.15,
     }),
     # shapes with half the kind contrast scenes naming the colour too ("red ball" beside a red cup):
     # in v7zl's and v7zm's crowded validation scenes a target with a same-coloured distractor of
-    # another kind, named by colour and kind, succeeded in 23-33% of trials, without one in 94-97%
+    # another kind, named by colour and kind, succeeded in 23-33% of trials, without one in 94-97%;
+    # v7zo: those cells pass, the held-out kind × colour compositions fall (same section)
     "named_kinds": BroadMix(bare_share=0.6, place_max_objects=5, kind_colour_share=0.5, contrast_weights={
         "colour": 0.2, "kind": 0.4, "side": 0.08, "height": 0.02, "order": 0.05, "label": 0.15, "distractors": 0.1,
     }),
