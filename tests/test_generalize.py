@@ -209,6 +209,7 @@ def test_kind_colour_share_names_the_shared_colour_in_both_variants_of_a_kind_pa
         assert bare.prompt.split()[1] == bare.objects[bare.goal.obj].kind.split()[0]
     assert 0.35 < named / both_colourable < 0.65
     assert broad_mix("named_kinds").kind_colour_share == 0.5 and broad_mix("shapes").kind_colour_share == 0.0
+    assert broad_mix("named_kinds_low").kind_colour_share == 0.15
     with pytest.raises(ValueError, match="kind_colour_share"):
         BroadMix(kind_colour_share=1.5)
 

@@ -103,6 +103,10 @@ BROAD_MIXES: Mapping[str, BroadMix] = MappingProxyType({
     "named_kinds": BroadMix(bare_share=0.6, place_max_objects=5, kind_colour_share=0.5, contrast_weights={
         "colour": 0.2, "kind": 0.4, "side": 0.08, "height": 0.02, "order": 0.05, "label": 0.15, "distractors": 0.1,
     }),
+    # named_kinds at 0.15: does a smaller share keep the crowd's gain without the compositions' loss?
+    "named_kinds_low": BroadMix(bare_share=0.6, place_max_objects=5, kind_colour_share=0.15, contrast_weights={
+        "colour": 0.2, "kind": 0.4, "side": 0.08, "height": 0.02, "order": 0.05, "label": 0.15, "distractors": 0.1,
+    }),
     # a stage-1 mix: colour keeps most of its uniform share (v7f, shapes from scratch, lost 40 colour
     # cells) while colourable kinds are named bare beside same-colour look-alikes from the start
     "colour_kinds": BroadMix(bare_share=0.6, place_max_objects=5, contrast_weights={
