@@ -43,6 +43,11 @@ def company(scene) -> tuple[str, float]:
     return kind, near
 
 
+def share(ok: np.ndarray, mask: np.ndarray) -> str:
+    """Successes / trials among the trials `mask` selects."""
+    return f"{int(ok[mask].sum())}/{int(mask.sum())}" if mask.any() else "–"
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--checkpoint", default=None, help="default: the shipped generalist")
@@ -64,11 +69,7 @@ def main() -> None:
         ok = np.asarray(res.per_trial)
         kinds = np.asarray([k for k, _ in seen])
         near = np.asarray([d for _, d in seen]) < NEAR
-
-        def share(mask: np.ndarray) -> str:
-            return f"{int(ok[mask].sum())}/{int(mask.sum())}" if mask.any() else "–"
-
-        row = [share(kinds == g) for g in groups] + [share(near), share(~near)]
+        row = [share(ok, kinds == g) for g in groups] + [share(ok, near), share(ok, ~near)]
         print(f"| `{res.cell.name}` | {res.successes}/{res.trials} | " + " | ".join(row) + " |", flush=True)
 
 

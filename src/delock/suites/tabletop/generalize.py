@@ -193,8 +193,7 @@ def contrast_scene(rng: np.random.Generator, variant: int = 0, weights: Mapping[
             scene = name_object(scene, variant % len(scene.objects))
         # no draw at 0: earlier pre-training data stay as they were
         if kind_colour_share > 0 and cell.attribute == "kind" and rng.random() < kind_colour_share:
-            named = scene.objects[scene.goal.obj]
-            scene = replace(scene, prompt=grammar.place(describe(named.kind, named.colour), scene.fixtures[0].kind))
+            scene = replace(scene, prompt=_place_prompt(scene, scene.goal.obj))
         if not shows_held_out(scene):  # the mirror has the same things, so both variants agree
             return replace(scene, family="contrast")
     raise RuntimeError("100 contrast scenes in a row showed a held-out composition")
@@ -209,9 +208,13 @@ def name_object(scene: Scene, k: int) -> Scene:
     if not 0 <= k < len(scene.objects):
         raise ValueError(f"object {k} of a scene with {len(scene.objects)} objects")
     objects = tuple(replace(o, label="target" if i == k else "distractor") for i, o in enumerate(scene.objects))
+    return replace(scene, objects=objects, prompt=_place_prompt(scene, k), goal=replace(scene.goal, obj=k))
+
+
+def _place_prompt(scene: Scene, k: int) -> str:
+    """"put <colour> <kind> on <fixture>": object k named by colour and kind, onto the scene's fixture."""
     named = scene.objects[k]
-    return replace(scene, objects=objects, prompt=grammar.place(describe(named.kind, named.colour), scene.fixtures[0].kind),
-                   goal=replace(scene.goal, obj=k))
+    return grammar.place(describe(named.kind, named.colour), scene.fixtures[0].kind)
 
 
 def _pairs(values) -> list[tuple[str, str]]:
