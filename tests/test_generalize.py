@@ -214,6 +214,58 @@ def test_kind_colour_share_names_the_shared_colour_in_both_variants_of_a_kind_pa
         BroadMix(kind_colour_share=1.5)
 
 
+def test_conjunction_scenes_need_both_words_where_the_instructed_kind_has_a_twin():
+    from delock.suites.tabletop.env import _seed_rng
+    from delock.suites.tabletop.generalize import contrast_scene, shows_held_out
+    from delock.suites.tabletop.pretrain import BroadMix, broad_mix
+    from delock.suites.tabletop.world import KINDS
+
+    only = {"kind": 1.0}
+    conj = twinned = 0
+    for s in range(300):
+        a, b = (contrast_scene(_seed_rng(s), v, only, conjunction_share=0.5) for v in (0, 1))
+        # one layout for both variants, whatever the draw
+        assert [(o.kind, o.colour, o.pos) for o in a.objects] == [(o.kind, o.colour, o.pos) for o in b.objects]
+        assert not shows_held_out(a)
+        if len(a.objects) != 3:
+            continue
+        conj += 1
+        for sc in (a, b):
+            goal = sc.objects[sc.goal.obj]
+            assert sc.prompt.startswith(f"put {goal.colour + ' ' if goal.colour else ''}{goal.kind} ")
+            same_kind = [o for o in sc.objects if o.kind == goal.kind and o is not goal]
+            same_colour = [o for o in sc.objects if o.colour == goal.colour and o is not goal]
+            # two colourable kinds, one of them twice, in another colour: the pair keeps its one colour
+            kinds = [o.kind for o in sc.objects]
+            assert len(set(kinds)) == 2 and all(KINDS[k].colourable for k in kinds)
+            assert len({o.colour for o in sc.objects}) == 2
+            if same_kind:  # neither word alone names the goal: a twin of its kind, one of its colour
+                twinned += 1
+                assert len(same_kind) == 1 and same_kind[0].colour != goal.colour and len(same_colour) == 1
+            else:  # the goal's kind alone names it; the colour word is true of another object too
+                assert len(same_colour) == 1 and same_colour[0].kind != goal.kind
+        plain = contrast_scene(_seed_rng(s), 0, only)  # without the share: two objects, the bare kind
+        assert len(plain.objects) == 2
+    # the scripted expert (which makes the demos) solves them
+    from delock.suites.tabletop import SuiteConfig
+    from delock.suites.tabletop.env import TabletopEnv
+    from delock.suites.tabletop.expert import expert_actions
+
+    scenes = [sc for s in range(300) for sc in (contrast_scene(_seed_rng(s), 1, only, conjunction_share=1.0),)
+              if len(sc.objects) == 3][:40]
+    env = TabletopEnv("pretrain", len(scenes), SuiteConfig())
+    env.reset_to(scenes)
+    rng, info = np.random.default_rng(0), {}
+    while not env.done.all():
+        _, _, _, _, info = env.step(expert_actions(env, rng))
+    assert len(scenes) == 40 and info["is_success"].mean() > 0.95
+    # kind cells of two colourable kinds are 20 of 90 (a food pair gets its plain scene)
+    assert 0.05 < conj / 300 < 0.2 and 0.3 < twinned / (2 * conj) < 0.7
+    assert broad_mix("conjunctions").conjunction_share == 0.5 and broad_mix("shapes").conjunction_share == 0.0
+    with pytest.raises(ValueError, match="conjunction_share"):
+        BroadMix(conjunction_share=-0.1)
+
+
 def test_a_cell_and_its_mirror_draw_the_same_layout():
     for cell in cells():
         if cell.attribute == "distractors":

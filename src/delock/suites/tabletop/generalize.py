@@ -178,17 +178,26 @@ def draw_training_cell(rng: np.random.Generator, weights: Mapping[str, float] | 
 
 def contrast_scene(rng: np.random.Generator, variant: int = 0, weights: Mapping[str, float] | None = None,
                    focus: tuple[tuple[str, float], ...] = (), focus_share: float = 0.0,
-                   distractor_pairs: bool = False, kind_colour_share: float = 0.0) -> Scene:
+                   distractor_pairs: bool = False, kind_colour_share: float = 0.0,
+                   conjunction_share: float = 0.0) -> Scene:
     """A pre-training scene of a random training cell (`draw_training_cell`); odd variants instruct
     the look-alike instead (its mirror cell draws the same layout: a contrast pair, only the words
     tell the two apart). A distractor cell is its own mirror, so its variants are one scene twice;
     with `distractor_pairs` variant v names the scene's object v mod n instead (`name_object`).
     A kind cell names the bare kind beside a same-coloured other kind; with `kind_colour_share`
     that share of its scenes names the colour too ("red ball" beside a red cup: the colour word
-    true of both, only the kind word tells them apart; both variants draw the same choice)."""
+    true of both, only the kind word tells them apart; both variants draw the same choice). With
+    `conjunction_share` that share of kind-cell scenes is a `conjunction_scene` instead."""
     for _ in range(100):  # a kind or distractor cell may draw a held-out kind × colour: draw again
         cell = draw_training_cell(rng, weights, focus, focus_share)
-        scene = cell_scene(mirror(cell) if variant % 2 else cell, rng)
+        instructed = mirror(cell) if variant % 2 else cell
+        # no draw at 0: earlier pre-training data stay as they were
+        if conjunction_share > 0 and cell.attribute == "kind" and rng.random() < conjunction_share:
+            scene = conjunction_scene(instructed, rng)
+            if not shows_held_out(scene):
+                return replace(scene, family="contrast")
+            continue
+        scene = cell_scene(instructed, rng)
         if distractor_pairs and cell.attribute == "distractors":
             scene = name_object(scene, variant % len(scene.objects))
         # no draw at 0: earlier pre-training data stay as they were
@@ -209,6 +218,33 @@ def name_object(scene: Scene, k: int) -> Scene:
         raise ValueError(f"object {k} of a scene with {len(scene.objects)} objects")
     objects = tuple(replace(o, label="target" if i == k else "distractor") for i, o in enumerate(scene.objects))
     return replace(scene, objects=objects, prompt=_place_prompt(scene, k), goal=replace(scene.goal, obj=k))
+
+
+def conjunction_scene(cell: Cell, rng: np.random.Generator) -> Scene:
+    """A kind cell's pair (two colourable kinds of one colour) with a third object: one of the two
+    kinds again, in another colour; every object named by colour and kind. Where the instructed
+    kind has the twin, only both words together pick it out ("red ball" beside a red cup and a
+    green ball), so neither word alone decides, and no colour × kind is taught as a unit. A cell
+    and its mirror draw the same layout (the twin is chosen in the pair's canonical order). A
+    pair with a food has no shared colour to contrast: its plain `cell_scene`."""
+    if cell.attribute != "kind":
+        raise ValueError(f"a conjunction scene extends a kind cell, got {cell.name}")
+    first, second = sorted((cell.instructed, cell.other))
+    if not (KINDS[first].colourable and KINDS[second].colourable):
+        return cell_scene(cell, rng)
+    colour = str(COLOURS[int(rng.integers(len(COLOURS)))])
+    twin = (first, second)[int(rng.integers(2))]
+    others = [c for c in COLOURS if c != colour]
+    specs = ((first, colour, first), (second, colour, second), (twin, str(others[int(rng.integers(len(others)))]), "twin"))
+    ee = _start(rng)
+    lay = Layout(rng, [(ee, 0.05)])
+    fixture = _fixture(rng, lay)
+    objects = [Obj(k, c, lay.sample(KINDS[k].radius, ANYWHERE), label) for k, c, label in specs]
+    objects = [objects[int(i)] for i in rng.permutation(len(objects))]
+    target = [o.label for o in objects].index(cell.instructed)
+    named = objects[target]
+    return Scene(tuple(objects), (fixture,), (), (), ee, grammar.place(describe(named.kind, named.colour), fixture.kind),
+                 Goal("place", target, 0), BOTH, "generalize/conjunction")
 
 
 def _place_prompt(scene: Scene, k: int) -> str:

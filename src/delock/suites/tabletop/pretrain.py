@@ -48,6 +48,9 @@ class BroadMix:
         instruction, as every generalist up to v7zl saw it (their data stay byte-identical).
     kind_colour_share: the share of kind-cell contrast scenes whose prompt names the colour with
         the kind ("put red ball on plate" beside a red cup); 0 names the bare kind, as up to v7zm.
+    conjunction_share: the share of kind-cell contrast scenes of two colourable kinds drawn as
+        `generalize.conjunction_scene` (a third object, one of the kinds in another colour; colour
+        and kind named): 0 draws none, as up to v7zp.
     """
 
     bare_share: float = 0.3
@@ -55,6 +58,7 @@ class BroadMix:
     contrast_weights: Mapping[str, float] | None = None
     distractor_pairs: bool = False
     kind_colour_share: float = 0.0
+    conjunction_share: float = 0.0
 
     def __post_init__(self) -> None:
         from delock.suites.tabletop.generalize import ATTRIBUTES, MAX_DISTRACTORS
@@ -63,6 +67,8 @@ class BroadMix:
             raise ValueError(f"bare_share must be in [0, 1], got {self.bare_share!r}")
         if not 0.0 <= self.kind_colour_share <= 1.0:
             raise ValueError(f"kind_colour_share must be in [0, 1], got {self.kind_colour_share!r}")
+        if not 0.0 <= self.conjunction_share <= 1.0:
+            raise ValueError(f"conjunction_share must be in [0, 1], got {self.conjunction_share!r}")
         if not 1 <= self.place_max_objects <= MAX_DISTRACTORS + 1:
             raise ValueError(f"place_max_objects must be in [1, {MAX_DISTRACTORS + 1}], got {self.place_max_objects!r}")
         if self.contrast_weights is not None:
@@ -105,6 +111,14 @@ BROAD_MIXES: Mapping[str, BroadMix] = MappingProxyType({
     }),
     # named_kinds at 0.15: does a smaller share keep the crowd's gain without the compositions' loss?
     "named_kinds_low": BroadMix(bare_share=0.6, place_max_objects=5, kind_colour_share=0.15, contrast_weights={
+        "colour": 0.2, "kind": 0.4, "side": 0.08, "height": 0.02, "order": 0.05, "label": 0.15, "distractors": 0.1,
+    }),
+    # named_kinds (half the kind contrast scenes of two colourable kinds named by colour and kind)
+    # with a third object in them, one of the two kinds in another colour: the kind word has to
+    # count beside a shared colour word (v7zo's crowd gain) while the colour word still decides
+    # where the twin stands, so colour × kind is not learnt as a unit (v7zo's loss on the held-out
+    # compositions)
+    "conjunctions": BroadMix(bare_share=0.6, place_max_objects=5, conjunction_share=0.5, contrast_weights={
         "colour": 0.2, "kind": 0.4, "side": 0.08, "height": 0.02, "order": 0.05, "label": 0.15, "distractors": 0.1,
     }),
     # a stage-1 mix: colour keeps most of its uniform share (v7f, shapes from scratch, lost 40 colour
@@ -278,7 +292,7 @@ def _draw(rng: np.random.Generator, task_mix: float, variant: int, contrast: flo
         from delock.suites.tabletop.generalize import contrast_scene
 
         return contrast_scene(rng, variant, mix.contrast_weights, focus, focus_share, mix.distractor_pairs,
-                              mix.kind_colour_share)
+                              mix.kind_colour_share, mix.conjunction_share)
     names = list(FAMILIES)
     weights = np.array([FAMILIES[n][1] for n in names])
     name = names[int(rng.choice(len(names), p=weights / weights.sum()))]
