@@ -110,6 +110,7 @@ BROAD_MIXES: Mapping[str, BroadMix] = MappingProxyType({
         "colour": 0.2, "kind": 0.4, "side": 0.08, "height": 0.02, "order": 0.05, "label": 0.15, "distractors": 0.1,
     }),
     # named_kinds at 0.15: does a smaller share keep the crowd's gain without the compositions' loss?
+    # v7zp: neither (docs/model_card.md, "Colour and kind named together")
     "named_kinds_low": BroadMix(bare_share=0.6, place_max_objects=5, kind_colour_share=0.15, contrast_weights={
         "colour": 0.2, "kind": 0.4, "side": 0.08, "height": 0.02, "order": 0.05, "label": 0.15, "distractors": 0.1,
     }),
@@ -117,7 +118,7 @@ BROAD_MIXES: Mapping[str, BroadMix] = MappingProxyType({
     # with a third object in them, one of the two kinds in another colour: the kind word has to
     # count beside a shared colour word (v7zo's crowd gain) while the colour word still decides
     # where the twin stands, so colour × kind is not learnt as a unit (v7zo's loss on the held-out
-    # compositions)
+    # compositions); v7zq: the held-out compositions fall nearly as far (same section)
     "conjunctions": BroadMix(bare_share=0.6, place_max_objects=5, conjunction_share=0.5, contrast_weights={
         "colour": 0.2, "kind": 0.4, "side": 0.08, "height": 0.02, "order": 0.05, "label": 0.15, "distractors": 0.1,
     }),
