@@ -54,6 +54,36 @@ def test_resume_reproduces_uninterrupted_run(tmp_path):
         assert torch.equal(v, w), k
 
 
+def test_ema_is_the_closed_form_average_of_the_steps_weights_and_survives_a_resume(tmp_path):
+    """With decay d the returned weights are e₁ = w₁, eₖ = d·eₖ₋₁ + (1 − d)·wₖ over the raw weights
+    wₖ after each step (read from per-step checkpoints of a run killed and resumed every step)."""
+    d = 0.6
+    cfg = TrainConfig(steps=3, batch_size=4, warmup_steps=0, lr=3e-3, log_every=1, checkpoint_every=1, ema_decay=d)
+    data = SyntheticBatches(fresh_model().cfg)
+    raw = []
+    for _ in range(2):
+        train(fresh_model(), data, cfg, tmp_path / "cut", stop_after=1, progress=False)
+        raw.append(load_tensors(tmp_path / "cut" / "checkpoint" / "model.safetensors"))
+    resumed = train(fresh_model(), data, cfg, tmp_path / "cut", progress=False)
+    raw.append(load_tensors(tmp_path / "cut" / "checkpoint" / "model.safetensors"))  # the raw weights, kept
+    full = train(fresh_model(), data, cfg, tmp_path / "full", progress=False)
+    plain = train(fresh_model(), data, dataclasses.replace(cfg, ema_decay=0.0), tmp_path / "plain", progress=False)
+    moved = 0
+    for name, value in resumed.state_dict().items():
+        if not value.is_floating_point():
+            continue
+        expect = raw[0][name].clone()
+        for w in raw[1:]:
+            expect = d * expect + (1 - d) * w[name]
+        assert torch.allclose(value, expect, atol=1e-6), name
+        assert torch.equal(value, full.state_dict()[name]), name       # resumed == uninterrupted
+        assert torch.equal(plain.state_dict()[name], raw[-1][name])    # without EMA: the last weights
+        moved += not torch.equal(value, raw[-1][name])
+    assert moved > 0
+    with pytest.raises(ValueError, match="ema_decay"):
+        TrainConfig(steps=1, ema_decay=1.0)
+
+
 def test_coupled_anchor_logs_penalty_and_limits_drift(tmp_path):
     data = SyntheticBatches(fresh_model().cfg)
     drifts = {}

@@ -64,6 +64,7 @@ class PretrainConfig:
     batch_size: int = 32
     lr: float = 1e-3
     warmup_steps: int = 500
+    ema_decay: float = 0.0         # an exponential moving average of the weights is the saved model (0: the last weights)
     size: str = "base"
     action_repr: Literal["delta", "absolute"] = "absolute"
     out: Path = Path("runs/generalist")
@@ -309,7 +310,8 @@ def pretrain_on(cfg: PretrainConfig, data, t_data: float, t0: float) -> Path:
             raise ValueError(f"--init {cfg.init}: its model config differs from the one these data, --size and "
                              f"--stem-channels/--token-merge/--expert-width give, so it cannot be continued on them ({'; '.join(differ)})")
     train_cfg = TrainConfig(steps=cfg.steps, batch_size=cfg.batch_size, lr=cfg.lr, warmup_steps=cfg.warmup_steps,
-                            seed=cfg.seed, log_every=50, checkpoint_every=1000, schedule="cosine")
+                            seed=cfg.seed, log_every=50, checkpoint_every=1000, schedule="cosine",
+                            ema_decay=cfg.ema_decay)
     out = Path(cfg.out)
     weights = {"grounding": cfg.grounding_weight} if grounded else {}
     weights |= {"kinds": cfg.kind_weight} if kinds else {}

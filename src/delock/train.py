@@ -1,7 +1,8 @@
 """One training loop for pre-training and every post-training recipe.
 
 AdamW, grad-norm clip, linear warm-up then constant LR, no EMA (the benchmark's post-training
-settings; pre-training may decay the LR with a cosine).
+settings; pre-training may decay the LR with a cosine and keep an exponential moving average of
+the weights, `ema_decay`, which the trained model then takes).
 Runs under `accelerate launch` / `torchrun` (DDP; the model is called through its forward so DDP
 sees it): each process trains on its own contiguous share of the step's global batch of
 `batch_size` rows (a source with a `shard` method loads only that share; otherwise the global
@@ -57,6 +58,7 @@ class TrainConfig:
     log_every: int = 25
     checkpoint_every: int = 500
     micro_batch_size: int = 0             # rows per forward/backward (0: a process's whole share, no accumulation)
+    ema_decay: float = 0.0                # an EMA of the weights (torch's AveragedModel) returned at the end (0: none)
 
     def __post_init__(self) -> None:
         if self.steps < 1 or self.batch_size < 1:
@@ -72,6 +74,8 @@ class TrainConfig:
             raise ValueError(f"schedule must be 'constant' or 'cosine', got {self.schedule!r}")
         if self.anchor_mode not in ("coupled", "decoupled"):
             raise ValueError(f"anchor_mode must be 'coupled' or 'decoupled', got {self.anchor_mode!r}")
+        if not 0.0 <= self.ema_decay < 1.0:
+            raise ValueError(f"ema_decay must be in [0, 1), got {self.ema_decay}")
         if self.log_every < 1 or self.checkpoint_every < 1:
             raise ValueError("log_every and checkpoint_every must be >= 1")
 
@@ -201,6 +205,7 @@ def train(
     optimizer = adamw(groups, lr=cfg.lr)
     scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, _lr_lambda(cfg))
     trainable = [p for g in groups for p in g["params"]]
+    ema = _ema(model, cfg.ema_decay) if cfg.ema_decay > 0 else None
 
     start = 0
     ckpt = _checkpoint_dir(run_dir) if resume else None
@@ -219,6 +224,10 @@ def train(
         optimizer.load_state_dict(opt_state["optimizer"])
         scheduler.load_state_dict(opt_state["scheduler"])
         start = int(state["step"])
+        if ema is not None:
+            if not (ckpt / "ema.safetensors").exists():
+                raise CheckpointError(f"{ckpt} has no ema.safetensors, though its config keeps an EMA")
+            ema.load_state_dict(load_tensors(ckpt / "ema.safetensors"))
     if main:
         if ckpt is None and resume and (run_dir / "metrics.jsonl").exists():
             (run_dir / "metrics.jsonl").unlink()  # a run that never checkpointed starts over
@@ -260,6 +269,8 @@ def train(
             metrics = {k: sum(m[k] for m in step_metrics) / n_micro for k in step_metrics[0]}
             grad_norm = accelerator.clip_grad_norm_(trainable, cfg.grad_clip)
             optimizer.step()
+            if ema is not None:  # every process holds the same weights after the step, so the same average
+                ema.update_parameters(accelerator.unwrap_model(model))
             lr = scheduler.get_last_lr()[0]
             scheduler.step()
             if anchor is not None and cfg.anchor_mode == "decoupled" and cfg.anchor_lambda > 0:
@@ -284,9 +295,21 @@ def train(
                 bar.set_postfix(loss=f"{row['loss']:.4f}")
             if main and save_checkpoints and (done % cfg.checkpoint_every == 0 or done == cfg.steps):
                 _save_checkpoint(run_dir, accelerator.unwrap_model(model), optimizer, scheduler, done, cfg,
-                                 extra_parameters)
+                                 extra_parameters, ema)
     bar.close()
-    return accelerator.unwrap_model(model)
+    model = accelerator.unwrap_model(model)
+    if ema is not None and end == cfg.steps:  # the finished run hands on the average (the checkpoint keeps the raw weights)
+        with torch.no_grad():
+            for name, tensor in ema.module.state_dict().items():
+                model.state_dict()[name].copy_(tensor)
+    return model
+
+
+def _ema(model: nn.Module, decay: float):
+    from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
+
+    # buffers averaged too, so the average is a whole model; its first update copies the weights
+    return AveragedModel(model, multi_avg_fn=get_ema_multi_avg_fn(decay), use_buffers=True)
 
 
 def _with_defaults(saved: dict) -> dict:
@@ -305,7 +328,7 @@ def _truncate_metrics(path: Path, upto_step: int) -> None:
 
 
 def _save_checkpoint(run_dir: Path, model: nn.Module, optimizer, scheduler, step: int, cfg: TrainConfig,
-                     extra_parameters: list[nn.Parameter] | None) -> None:
+                     extra_parameters: list[nn.Parameter] | None, ema: nn.Module | None = None) -> None:
     tmp = run_dir / ".checkpoint.tmp"
     if tmp.exists():
         shutil.rmtree(tmp)
@@ -313,6 +336,8 @@ def _save_checkpoint(run_dir: Path, model: nn.Module, optimizer, scheduler, step
     save_tensors(tmp / "model.safetensors", model.state_dict())
     if extra_parameters:
         save_tensors(tmp / "extra.safetensors", {f"extra.{i}": p for i, p in enumerate(extra_parameters)})
+    if ema is not None:
+        save_tensors(tmp / "ema.safetensors", ema.state_dict())
     buffer = io.BytesIO()
     torch.save({"optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict()}, buffer)
     atomic_write_bytes(tmp / "optimizer.pt", buffer.getvalue())
