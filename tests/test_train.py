@@ -14,7 +14,7 @@ from delock.anchor import DriftAnchor
 from delock.backends.tiny import TinyVLA, TinyVLAConfig
 from delock.policy import Observation, TrainBatch
 from delock.batches import shard_batch
-from delock.checkpoint import load_tensors
+from delock.checkpoint import CheckpointError, load_tensors
 from delock.train import TrainConfig, read_metrics, train
 
 WORDS = ("put", "mug", "on", "plate")
@@ -80,6 +80,9 @@ def test_ema_is_the_closed_form_average_of_the_steps_weights_and_survives_a_resu
         assert torch.equal(plain.state_dict()[name], raw[-1][name])    # without EMA: the last weights
         moved += not torch.equal(value, raw[-1][name])
     assert moved > 0
+    (tmp_path / "full" / "checkpoint" / "ema.safetensors").unlink()  # a checkpoint that lost its average
+    with pytest.raises(CheckpointError, match="has no ema.safetensors"):
+        train(fresh_model(), data, cfg, tmp_path / "full", progress=False)
     with pytest.raises(ValueError, match="ema_decay"):
         TrainConfig(steps=1, ema_decay=1.0)
 

@@ -205,7 +205,6 @@ def train(
     optimizer = adamw(groups, lr=cfg.lr)
     scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, _lr_lambda(cfg))
     trainable = [p for g in groups for p in g["params"]]
-    ema = _ema(model, cfg.ema_decay) if cfg.ema_decay > 0 else None
 
     start = 0
     ckpt = _checkpoint_dir(run_dir) if resume else None
@@ -224,10 +223,6 @@ def train(
         optimizer.load_state_dict(opt_state["optimizer"])
         scheduler.load_state_dict(opt_state["scheduler"])
         start = int(state["step"])
-        if ema is not None:
-            if not (ckpt / "ema.safetensors").exists():
-                raise CheckpointError(f"{ckpt} has no ema.safetensors, though its config keeps an EMA")
-            ema.load_state_dict(load_tensors(ckpt / "ema.safetensors"))
     if main:
         if ckpt is None and resume and (run_dir / "metrics.jsonl").exists():
             (run_dir / "metrics.jsonl").unlink()  # a run that never checkpointed starts over
@@ -235,6 +230,12 @@ def train(
         if start == 0:
             (run_dir / "param_groups.txt").write_text(param_table(model, param_groups, anchor)[0] + "\n")
     model, optimizer = accelerator.prepare(model, optimizer)
+    # the average lives beside the weights, on their device
+    ema = _ema(accelerator.unwrap_model(model), cfg.ema_decay) if cfg.ema_decay > 0 else None
+    if ema is not None and ckpt is not None:
+        if not (ckpt / "ema.safetensors").exists():
+            raise CheckpointError(f"{ckpt} has no ema.safetensors, though its config keeps an EMA")
+        ema.load_state_dict(load_tensors(ckpt / "ema.safetensors"))
     model.train()
     end = cfg.steps if stop_after is None else min(cfg.steps, start + stop_after)
     bar = tqdm(range(start, end), initial=start, total=cfg.steps, disable=not progress or not main,
@@ -300,16 +301,17 @@ def train(
     model = accelerator.unwrap_model(model)
     if ema is not None and end == cfg.steps:  # the finished run hands on the average (the checkpoint keeps the raw weights)
         with torch.no_grad():
-            for name, tensor in ema.module.state_dict().items():
-                model.state_dict()[name].copy_(tensor)
+            for p, averaged in zip(model.parameters(), ema.module.parameters()):
+                p.copy_(averaged)
     return model
 
 
 def _ema(model: nn.Module, decay: float):
     from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
 
-    # buffers averaged too, so the average is a whole model; its first update copies the weights
-    return AveragedModel(model, multi_avg_fn=get_ema_multi_avg_fn(decay), use_buffers=True)
+    # parameters only (a backend's buffers may be integer, and are not trained); its first update
+    # copies the weights
+    return AveragedModel(model, multi_avg_fn=get_ema_multi_avg_fn(decay), use_buffers=False)
 
 
 def _with_defaults(saved: dict) -> dict:
