@@ -187,6 +187,16 @@ def test_distractor_pairs_name_another_object_of_the_same_crowded_scene():
         name_object(cell_scene(crowded, scene_rng(crowded, 0)), 7)
 
 
+def _contrast_pair(seed: int, weights, **options):
+    """A contrast scene under its two variants, checked to share one layout."""
+    from delock.suites.tabletop.env import _seed_rng
+    from delock.suites.tabletop.generalize import contrast_scene
+
+    a, b = (contrast_scene(_seed_rng(seed), v, weights, **options) for v in (0, 1))
+    assert [(o.kind, o.colour, o.pos) for o in a.objects] == [(o.kind, o.colour, o.pos) for o in b.objects]
+    return a, b
+
+
 def test_kind_colour_share_names_the_shared_colour_in_both_variants_of_a_kind_pair():
     from delock.suites.tabletop.env import _seed_rng
     from delock.suites.tabletop.generalize import contrast_scene
@@ -196,8 +206,7 @@ def test_kind_colour_share_names_the_shared_colour_in_both_variants_of_a_kind_pa
     only = {"kind": 1.0}
     named = both_colourable = 0
     for s in range(300):
-        a, b = (contrast_scene(_seed_rng(s), v, only, kind_colour_share=0.5) for v in (0, 1))
-        assert [(o.kind, o.colour, o.pos) for o in a.objects] == [(o.kind, o.colour, o.pos) for o in b.objects]
+        a, b = _contrast_pair(s, only, kind_colour_share=0.5)
         ga, gb = a.objects[a.goal.obj], b.objects[b.goal.obj]
         assert ga.kind != gb.kind and ga.kind in a.prompt and gb.kind in b.prompt
         says = [g.colour is not None and f"{g.colour} {g.kind}" in sc.prompt for g, sc in ((ga, a), (gb, b))]
@@ -223,9 +232,7 @@ def test_conjunction_scenes_need_both_words_where_the_instructed_kind_has_a_twin
     only = {"kind": 1.0}
     conj = twinned = 0
     for s in range(300):
-        a, b = (contrast_scene(_seed_rng(s), v, only, conjunction_share=0.5) for v in (0, 1))
-        # one layout for both variants, whatever the draw
-        assert [(o.kind, o.colour, o.pos) for o in a.objects] == [(o.kind, o.colour, o.pos) for o in b.objects]
+        a, b = _contrast_pair(s, only, conjunction_share=0.5)
         assert not shows_held_out(a)
         if len(a.objects) != 3:
             continue
