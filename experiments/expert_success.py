@@ -1,6 +1,6 @@
 """The scripted expert's success and episode length on every task, condition and the pre-training mix.
 
-    python experiments/expert_success.py [--seeds 1000] [--first-seed 10000] [--grip-timing settle]
+    python experiments/expert_success.py [--seeds 1000] [--first-seed 10000] [--grip-timing settle] [--landing-speed 0.5]
 
 Prints the table of docs/suite.md ("The scripted expert"): successes, mean and range of steps
 per episode, for seeds first-seed .. first-seed + seeds - 1 (the expert's jitter from rng seed 0).
@@ -32,8 +32,9 @@ def main() -> None:
     ap.add_argument("--seeds", type=int, default=1000)
     ap.add_argument("--first-seed", type=int, default=10000)
     ap.add_argument("--grip-timing", choices=("arrive", "settle"), default="arrive")
+    ap.add_argument("--landing-speed", type=float, default=1.0)
     args = ap.parse_args()
-    config = SuiteConfig(grip_timing=args.grip_timing)
+    config = SuiteConfig(grip_timing=args.grip_timing, landing_speed=args.landing_speed)
     seeds = range(args.first_seed, args.first_seed + args.seeds)
     cases = [(tid, c.name) for tid, t in TASKS.items() for c in t.conditions()] + [("pretrain", None)]
     print("| task | condition | success | mean steps | range |\n|---|---|---|---|---|")

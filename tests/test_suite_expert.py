@@ -73,6 +73,38 @@ def test_settle_timing_grips_a_step_after_landing():
         SuiteConfig(grip_timing="late")
 
 
+
+def _closing_moves(config):
+    """Per T4 demo, the move of the frame that closes the gripper (in max_step units), and all frames."""
+    ds = generate_demos("T4", 60, seed=0, config=config)
+    moves, frames = [], 0
+    for e in ds.episodes:
+        a = ds.actions_delta[ds.episode_index == e["index"]]
+        moves.append(np.linalg.norm(a[np.flatnonzero(a[:, 2] > 0)[0], :2]))
+        frames += len(a)
+    return np.array(moves), frames
+
+
+def test_landing_speed_lands_the_last_stretch_in_shorter_steps():
+    """At landing_speed 0.5 the closing step covers at most half the episode's step (plus the
+    landing jitter); at 1 it covers up to a whole one, as before the option."""
+    full, n_full = _closing_moves(SuiteConfig())
+    half, n_half = _closing_moves(SuiteConfig(landing_speed=0.5))
+    assert np.median(full) > 0.35 and full.max() > 0.6
+    assert half.max() < 0.6 and np.median(half) < 0.3
+    assert n_half > n_full  # the shorter steps cost frames
+
+
+@pytest.mark.parametrize("source,condition", [("T2", "novel_red"), ("T5", None), ("T7", "novel_left"), ("pretrain", None)])
+def test_landing_speed_succeeds_too(source, condition):
+    assert _expert_rollout(source, condition, SuiteConfig(landing_speed=0.5))["is_success"].mean() >= 0.98
+
+
+@pytest.mark.parametrize("bad", [0.0, 0.1, 1.5, float("nan")])
+def test_landing_speed_out_of_range_is_refused(bad):
+    with pytest.raises(ValueError, match="landing_speed"):
+        SuiteConfig(landing_speed=bad)
+
 def _slip(env, armed=True, phase=0, reach=0.2):
     n = env.num_envs
     return slip_grip(env, np.zeros((n, 2)), np.full(n, -1.0), np.full(n, phase), np.full(n, reach), np.full(n, armed))

@@ -49,6 +49,7 @@ from delock.train import TrainConfig, plot_loss_curve, train
 # The suite-specific options of PretrainConfig and their defaults (a suite that does not list an
 # option in its `pretrain_options` refuses a value other than the default).
 SUITE_OPTION_DEFAULTS = {"instructions_per_scene": 1, "recovery_share": 0.0, "grip_timing": "arrive",
+                         "landing_speed": 1.0,
                          "contrast_share": 0.0, "hold_out": False, "broad_mix": "base", "setup_range": None,
                          "contrast_focus": None, "contrast_focus_share": 0.5}
 
@@ -85,6 +86,7 @@ class PretrainConfig:
     instructions_per_scene: int | None = None  # tabletop: each scene under this many instructions (None: 2; LIBERO 1)
     recovery_share: float = 0.0    # tabletop: share of episodes with one executed gripper slip and its recovery
     grip_timing: Literal["arrive", "settle"] = "arrive"  # tabletop: the expert grips on landing, or a step later
+    landing_speed: float = 1.0     # tabletop: the expert's speed share within a step of what it grips (SuiteConfig)
     # tabletop: share of the broad scenes drawn from the grammar's contrast cells (`delock generalize`'s kinds of
     # scene, held-out cells excluded)
     contrast_share: float = 0.0

@@ -39,6 +39,8 @@ class SuiteConfig:
         (`expert.slip_grip`). Benchmark demos (post-training data) never slip.
     grip_timing: when the scripted expert closes (opens) the gripper: "arrive" = in the step that
         lands on the object (drop point); "settle" = one step later, with the hand already there.
+    landing_speed: the expert's speed within one step of the object (door knob) it grips, as a
+        share of its episode's speed (1: no slowing; 0.5: that last stretch in half steps).
     pretrain_contrast: share of the broad (non-benchmark) pre-training scenes drawn from the
         grammar's contrast cells (`generalize.contrast_scene`: the instructed thing beside a
         look-alike that differs in one attribute only; held-out cells never drawn). 0 draws
@@ -68,6 +70,7 @@ class SuiteConfig:
     pretrain_instructions: int = 1
     pretrain_recovery: float = 0.0
     grip_timing: Literal["arrive", "settle"] = "arrive"
+    landing_speed: float = 1.0
     pretrain_contrast: float = 0.0
     pretrain_hold_out: bool = False
     pretrain_mix: str = "base"
@@ -113,6 +116,8 @@ class SuiteConfig:
         self._resolve_focus()
         if self.grip_timing not in GRIP_TIMINGS:
             raise ValueError(f"grip_timing must be one of {GRIP_TIMINGS}, got {self.grip_timing!r}")
+        if not 0.2 <= self.landing_speed <= 1.0:
+            raise ValueError(f"landing_speed must be in [0.2, 1], got {self.landing_speed!r}")
 
     def _resolve_focus(self) -> None:
         from delock.suites.tabletop.generalize import check_focus, focus_weights

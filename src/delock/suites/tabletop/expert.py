@@ -11,7 +11,8 @@ max_step), a curved approach (heading turned by up to 0.35 rad, a spiral that st
 grasp and release points off-centre (within a third of the object's radius, 0.05 of the
 target), how far a door is opened (1.0-1.15 rad; open counts from 0.9). Per step: Gaussian
 jitter of 10% of max_step on every move. `SuiteConfig.grip_timing` says when the gripper acts:
-in the step that lands on the object or drop point ("arrive") or in the step after ("settle").
+in the step that lands on the object or drop point ("arrive") or in the step after ("settle");
+`SuiteConfig.landing_speed` slows the last step's stretch before a grip.
 
 `slip_grip` perturbs what is *executed*, never what is recorded (DART-style recovery data): per
 armed episode one grasp or release too early (short of the object or target) or too late (held
@@ -99,14 +100,20 @@ def expert_commands(env: TabletopEnv, rng: np.random.Generator, target: str = "p
     release |= door & ((env.held_obj >= 0) | ((env.held_door >= 0) & ~pulling))
 
     # Move toward the waypoint: a turned heading far away, land exactly when within a step.
+    # Within one step of an object or knob to grip, steps shrink to `landing_speed` of the
+    # episode's speed, straight at it: a close the policy times a step early then falls short by
+    # that share of a step, not by a whole one.
     vec = way - env.ee
     dist = np.linalg.norm(vec, axis=-1)
-    arrive = dist <= step_len
+    gripping = reaching | (door & ~pulling)
+    landing = gripping & (dist <= step_len) & (env.config.landing_speed < 1.0)
+    step = np.where(landing, env.config.landing_speed * step_len, step_len)
+    arrive = dist <= step
     c, s = np.cos(curve), np.sin(curve)
-    heading = np.stack([c * vec[:, 0] - s * vec[:, 1], s * vec[:, 0] + c * vec[:, 1]], axis=-1)
-    far = heading / np.maximum(dist, 1e-9)[:, None] * step_len[:, None]
+    heading = np.where(landing[:, None], vec, np.stack([c * vec[:, 0] - s * vec[:, 1], s * vec[:, 0] + c * vec[:, 1]], axis=-1))
+    far = heading / np.maximum(dist, 1e-9)[:, None] * step[:, None]
     disp = np.where(arrive[:, None], vec, far)
-    jitter = rng.normal(0.0, _NOISE * ms, size=(n, 2)) * np.where(arrive, 0.3, 1.0)[:, None]
+    jitter = rng.normal(0.0, _NOISE * ms, size=(n, 2)) * np.where(arrive | landing, 0.3, 1.0)[:, None]
     disp = np.clip(disp + jitter * ~pulling[:, None], -ms, ms)
     disp[release] = 0.0
 
