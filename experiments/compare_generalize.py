@@ -8,7 +8,15 @@ what another training run of either recipe would do (one run each is never a ran
     python experiments/compare_generalize.py docs/results/generalize-v7o-test/generalize.json \
         docs/results/generalize-v7mr-test/generalize.json
 
-Used by docs/model_card.md, "A contrast focus, and a pointing loss".
+With `--seed-pair A B` (repeatable) further pairs of reports, each pair one training seed of the two
+recipes, add a table over the seeds: each seed's difference and the project's paired bootstrap
+(`stats.paired_bootstrap`) over training seeds, then cells, which speaks of training's noise too,
+as a ranking needs (≥ 3 seeds):
+
+    python experiments/compare_generalize.py <A seed 0> <B seed 0> --seed-pair <A seed 1> <B seed 1> \
+        --seed-pair <A seed 2> <B seed 2>
+
+Used by docs/model_card.md, "A contrast focus, and a pointing loss" and "Half-speed landings".
 """
 
 from __future__ import annotations
@@ -38,6 +46,8 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("a", type=Path)
     ap.add_argument("b", type=Path)
+    ap.add_argument("--seed-pair", nargs=2, type=Path, action="append", default=[], metavar=("A", "B"),
+                    help="another training seed's two reports (A, B)")
     args = ap.parse_args()
     a, b = json.loads(args.a.read_text()), json.loads(args.b.read_text())
     cells, diff = paired_cells(a, b)
@@ -55,6 +65,24 @@ def main() -> None:
         mine = [c for c, k in zip(cells, keep) if k]
         print(f"| {attribute} | {sum(c['rate'] >= bar for c in mine)} / {sum(rate_b[c['cell']] >= bar for c in mine)} | "
               f"{diff[keep].sum():+.0f} | |")
+    if args.seed_pair:
+        seeds_table([(args.a, args.b), *map(tuple, args.seed_pair)])
+
+
+def seeds_table(pairs: list[tuple[Path, Path]]) -> None:
+    """Per training seed A − B over all cells, and the bootstrap over (seed, cell)."""
+    diffs = {}
+    print("\n| training seed | A | B | successes, A − B |\n|---|---|---|---|")
+    for i, (pa, pb) in enumerate(pairs):
+        a, b = json.loads(pa.read_text()), json.loads(pb.read_text())
+        _, diff = paired_cells(a, b)
+        diffs[("all", i)] = diff
+        print(f"| {i} | {a.get('checkpoint')} | {b.get('checkpoint')} | {diff.sum():+.0f} |")
+    n = len(diffs[("all", 0)])
+    result = paired_bootstrap(diffs)
+    print(f"\nA − B, mean over {len(pairs)} seeds: {result.mean * n:+.1f} successes per seed; "
+          f"95% interval (training seeds, then cells, resampled): {result.low * n:+.1f} to {result.high * n:+.1f}"
+          f"{' (level: it covers 0)' if result.low <= 0 <= result.high else ''}.")
 
 
 if __name__ == "__main__":
