@@ -20,6 +20,7 @@ from __future__ import annotations
 import argparse
 import json
 import time
+from pathlib import Path
 
 import torch
 
@@ -73,7 +74,7 @@ def main() -> None:
     if min(args.samples) < 1 or min(args.noise_scale) < 0:
         raise SystemExit("--samples must be >= 1 and --noise-scale >= 0")
     torch.set_num_threads(args.threads)
-    report = json.loads(open(args.below).read())
+    report = json.loads(Path(args.below).read_text())
     by_name = {c.name: c for c in cells(ATTRIBUTES)}
     chosen = [by_name[c["cell"]] for c in report["cells"] if c["rate"] < args.under]
     if not chosen:

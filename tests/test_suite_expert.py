@@ -53,27 +53,6 @@ def test_settle_timing_succeeds_too(source, condition):
     assert _expert_rollout(source, condition, SuiteConfig(grip_timing="settle"))["is_success"].mean() >= 0.98
 
 
-def test_settle_timing_grips_a_step_after_landing():
-    """"arrive" closes in the landing step (a move of up to a full step); "settle" one step later,
-    when the hand already sits on the object (a move of at most 0.2 max_step plus jitter)."""
-    def grasp_moves(timing):
-        ds = generate_demos("T4", 60, seed=0, config=SuiteConfig(grip_timing=timing))
-        moves, frames = [], 0
-        for e in ds.episodes:
-            a = ds.actions_delta[ds.episode_index == e["index"]]
-            moves.append(np.linalg.norm(a[np.flatnonzero(a[:, 2] > 0)[0], :2]))  # the closing frame
-            frames += len(a)
-        return np.array(moves), frames
-
-    arrive, n_arrive = grasp_moves("arrive")
-    settle, n_settle = grasp_moves("settle")
-    assert settle.max() < 0.35 and np.median(arrive) > 0.35
-    assert n_settle - n_arrive >= 60  # a step more per grasp (and per release)
-    with pytest.raises(ValueError, match="grip_timing"):
-        SuiteConfig(grip_timing="late")
-
-
-
 def _closing_moves(config):
     """Per T4 demo, the move of the frame that closes the gripper (in max_step units), and all frames."""
     ds = generate_demos("T4", 60, seed=0, config=config)
@@ -83,6 +62,17 @@ def _closing_moves(config):
         moves.append(np.linalg.norm(a[np.flatnonzero(a[:, 2] > 0)[0], :2]))
         frames += len(a)
     return np.array(moves), frames
+
+
+def test_settle_timing_grips_a_step_after_landing():
+    """"arrive" closes in the landing step (a move of up to a full step); "settle" one step later,
+    when the hand already sits on the object (a move of at most 0.2 max_step plus jitter)."""
+    arrive, n_arrive = _closing_moves(SuiteConfig(grip_timing="arrive"))
+    settle, n_settle = _closing_moves(SuiteConfig(grip_timing="settle"))
+    assert settle.max() < 0.35 and np.median(arrive) > 0.35
+    assert n_settle - n_arrive >= 60  # a step more per grasp (and per release)
+    with pytest.raises(ValueError, match="grip_timing"):
+        SuiteConfig(grip_timing="late")
 
 
 def test_landing_speed_lands_the_last_stretch_in_shorter_steps():
@@ -104,6 +94,7 @@ def test_landing_speed_succeeds_too(source, condition):
 def test_landing_speed_out_of_range_is_refused(bad):
     with pytest.raises(ValueError, match="landing_speed"):
         SuiteConfig(landing_speed=bad)
+
 
 def _slip(env, armed=True, phase=0, reach=0.2):
     n = env.num_envs

@@ -110,7 +110,8 @@ def expert_commands(env: TabletopEnv, rng: np.random.Generator, target: str = "p
     step = np.where(landing, env.config.landing_speed * step_len, step_len)
     arrive = dist <= step
     c, s = np.cos(curve), np.sin(curve)
-    heading = np.where(landing[:, None], vec, np.stack([c * vec[:, 0] - s * vec[:, 1], s * vec[:, 0] + c * vec[:, 1]], axis=-1))
+    turned = np.stack([c * vec[:, 0] - s * vec[:, 1], s * vec[:, 0] + c * vec[:, 1]], axis=-1)
+    heading = np.where(landing[:, None], vec, turned)
     far = heading / np.maximum(dist, 1e-9)[:, None] * step[:, None]
     disp = np.where(arrive[:, None], vec, far)
     jitter = rng.normal(0.0, _NOISE * ms, size=(n, 2)) * np.where(arrive | landing, 0.3, 1.0)[:, None]
