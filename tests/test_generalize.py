@@ -409,3 +409,44 @@ def test_under_the_bar_names_a_reports_misses_and_as_many_perfect_cells():
     assert under_the_bar(report) == (["b", "c"], ["a", "d"])           # 28/30 is no control
     assert under_the_bar(report, ("colour", "kind")) == (["b"], ["a"])
     assert under_the_bar({"bar": 0.85, "cells": [cell("a", "colour", 30)]}) == ([], [])
+
+
+def test_lookalike_crowds_hold_a_same_coloured_other_kind_beside_a_target_named_by_both_words():
+    from delock.suites.tabletop import SuiteConfig
+    from delock.suites.tabletop.env import TabletopEnv, _seed_rng
+    from delock.suites.tabletop.expert import expert_actions
+    from delock.suites.tabletop.generalize import contrast_scene, lookalike_crowd_scene, shows_held_out
+    from delock.suites.tabletop.pretrain import BroadMix, broad_mix
+
+    only = {"distractors": 1.0}
+    scenes = []
+    for s in range(200):
+        sc = contrast_scene(_seed_rng(s), 0, only, lookalike_share=1.0)
+        goal = sc.objects[sc.goal.obj]
+        assert not shows_held_out(sc) and goal.colour is not None
+        assert sc.prompt.startswith(f"put {goal.colour} {goal.kind} ")
+        others = [o for o in sc.objects if o is not goal]
+        assert 1 <= len(others) <= 4 and len({(o.kind, o.colour) for o in sc.objects}) == len(sc.objects)
+        # the colour word is true of another object: only the kind word picks the goal out
+        assert any(o.colour == goal.colour and o.kind != goal.kind for o in others)
+        scenes.append(sc)
+    # at share 0 the crowd is drawn as before: the same scene as the cell's own
+    plain = contrast_scene(_seed_rng(3), 0, only)
+    assert plain == contrast_scene(_seed_rng(3), 0, only, lookalike_share=0.0)
+    def lookalike(sc) -> bool:
+        goal = sc.objects[sc.goal.obj]
+        return goal.colour is not None and any(o.colour == goal.colour and o.kind != goal.kind for o in sc.objects)
+
+    assert sum(lookalike(contrast_scene(_seed_rng(s), 0, only)) for s in range(200)) < 40
+    # the scripted expert (which makes the demos) solves them
+    env = TabletopEnv("pretrain", 40, SuiteConfig())
+    env.reset_to(scenes[:40])
+    rng, info = np.random.default_rng(0), {}
+    while not env.done.all():
+        _, _, _, _, info = env.step(expert_actions(env, rng))
+    assert info["is_success"].mean() > 0.95
+    with pytest.raises(ValueError, match="distractor cell"):
+        lookalike_crowd_scene(Cell("kind", "plain", "cup", "ball"), _seed_rng(0))
+    assert broad_mix("lookalikes").lookalike_share == 1.0 and broad_mix("shapes").lookalike_share == 0.0
+    with pytest.raises(ValueError, match="lookalike_share"):
+        BroadMix(lookalike_share=1.2)

@@ -179,7 +179,7 @@ def draw_training_cell(rng: np.random.Generator, weights: Mapping[str, float] | 
 def contrast_scene(rng: np.random.Generator, variant: int = 0, weights: Mapping[str, float] | None = None,
                    focus: tuple[tuple[str, float], ...] = (), focus_share: float = 0.0,
                    distractor_pairs: bool = False, kind_colour_share: float = 0.0,
-                   conjunction_share: float = 0.0) -> Scene:
+                   conjunction_share: float = 0.0, lookalike_share: float = 0.0) -> Scene:
     """A pre-training scene of a random training cell (`draw_training_cell`); odd variants instruct
     the look-alike instead (its mirror cell draws the same layout: a contrast pair, only the words
     tell the two apart). A distractor cell is its own mirror, so its variants are one scene twice;
@@ -187,7 +187,8 @@ def contrast_scene(rng: np.random.Generator, variant: int = 0, weights: Mapping[
     A kind cell names the bare kind beside a same-coloured other kind; with `kind_colour_share`
     that share of its scenes names the colour too ("red ball" beside a red cup: the colour word
     true of both, only the kind word tells them apart; both variants draw the same choice). With
-    `conjunction_share` that share of kind-cell scenes is a `conjunction_scene` instead."""
+    `conjunction_share` that share of kind-cell scenes is a `conjunction_scene` instead; with
+    `lookalike_share` that share of distractor-cell scenes a `lookalike_crowd_scene`."""
     for _ in range(100):  # a kind or distractor cell may draw a held-out kind × colour: draw again
         cell = draw_training_cell(rng, weights, focus, focus_share)
         instructed = mirror(cell) if variant % 2 else cell
@@ -197,7 +198,11 @@ def contrast_scene(rng: np.random.Generator, variant: int = 0, weights: Mapping[
             if not shows_held_out(scene):
                 return replace(scene, family="contrast")
             continue
-        scene = cell_scene(instructed, rng)
+        # no draw at 0: earlier pre-training data stay as they were
+        if lookalike_share > 0 and cell.attribute == "distractors" and rng.random() < lookalike_share:
+            scene = lookalike_crowd_scene(instructed, rng)
+        else:
+            scene = cell_scene(instructed, rng)
         if distractor_pairs and cell.attribute == "distractors":
             scene = name_object(scene, variant % len(scene.objects))
         # no draw at 0: earlier pre-training data stay as they were
@@ -218,6 +223,33 @@ def name_object(scene: Scene, k: int) -> Scene:
         raise ValueError(f"object {k} of a scene with {len(scene.objects)} objects")
     objects = tuple(replace(o, label="target" if i == k else "distractor") for i, o in enumerate(scene.objects))
     return replace(scene, objects=objects, prompt=_place_prompt(scene, k), goal=replace(scene.goal, obj=k))
+
+
+def lookalike_crowd_scene(cell: Cell, rng: np.random.Generator) -> Scene:
+    """A distractor cell's crowd (the target and `cell.other` distractors, distinct kind × colour
+    pairs, the target named by colour and kind) in which the first distractor is a colourable kind
+    other than the target's, in the target's colour: the colour word is true of both, so only the
+    kind word picks the target out. In `delock generalize`'s crowds such a look-alike stands
+    beside the target in about one scene in six at four distractors, and those fail most
+    (`experiments/crowd_lookalikes.py`)."""
+    if cell.attribute != "distractors":
+        raise ValueError(f"a look-alike crowd extends a distractor cell, got {cell.name}")
+    ee = _start(rng)
+    lay = Layout(rng, [(ee, 0.05)])
+    fixture = _fixture(rng, lay)
+    kind = COLOURABLE[int(rng.integers(len(COLOURABLE)))]
+    colour = str(COLOURS[int(rng.integers(len(COLOURS)))])
+    others = [k for k in COLOURABLE if k != kind]
+    chosen: list[tuple[str, str | None]] = [(kind, colour), (others[int(rng.integers(len(others)))], colour)]
+    while len(chosen) < int(cell.other) + 1:
+        k = tuple(KINDS)[int(rng.integers(len(KINDS)))]
+        pick = (k, _colour_of(k, rng))
+        if pick not in chosen:
+            chosen.append(pick)
+    objects = tuple(Obj(k, c, lay.sample(KINDS[k].radius, ANYWHERE), "target" if i == 0 else "distractor")
+                    for i, (k, c) in enumerate(chosen))
+    return Scene(objects, (fixture,), (), (), ee, grammar.place(describe(kind, colour), fixture.kind),
+                 Goal("place", 0, 0), BOTH, "generalize/distractors")
 
 
 def conjunction_scene(cell: Cell, rng: np.random.Generator) -> Scene:

@@ -51,6 +51,9 @@ class BroadMix:
     conjunction_share: the share of kind-cell contrast scenes of two colourable kinds drawn as
         `generalize.conjunction_scene` (a third object, one of the kinds in another colour; colour
         and kind named): 0 draws none, as up to v7zp.
+    lookalike_share: the share of distractor-cell contrast scenes drawn as
+        `generalize.lookalike_crowd_scene` (a same-coloured other kind among the distractors, the
+        target named by colour and kind, as every crowd names it): 0 draws none, as up to v7zt.
     """
 
     bare_share: float = 0.3
@@ -59,6 +62,7 @@ class BroadMix:
     distractor_pairs: bool = False
     kind_colour_share: float = 0.0
     conjunction_share: float = 0.0
+    lookalike_share: float = 0.0
 
     def __post_init__(self) -> None:
         from delock.suites.tabletop.generalize import ATTRIBUTES, MAX_DISTRACTORS
@@ -69,6 +73,8 @@ class BroadMix:
             raise ValueError(f"kind_colour_share must be in [0, 1], got {self.kind_colour_share!r}")
         if not 0.0 <= self.conjunction_share <= 1.0:
             raise ValueError(f"conjunction_share must be in [0, 1], got {self.conjunction_share!r}")
+        if not 0.0 <= self.lookalike_share <= 1.0:
+            raise ValueError(f"lookalike_share must be in [0, 1], got {self.lookalike_share!r}")
         if not 1 <= self.place_max_objects <= MAX_DISTRACTORS + 1:
             raise ValueError(f"place_max_objects must be in [1, {MAX_DISTRACTORS + 1}], got {self.place_max_objects!r}")
         if self.contrast_weights is not None:
@@ -120,6 +126,14 @@ BROAD_MIXES: Mapping[str, BroadMix] = MappingProxyType({
     # where the twin stands, so colour × kind is not learnt as a unit (v7zo's loss on the held-out
     # compositions); v7zq: the held-out compositions fall nearly as far (same section)
     "conjunctions": BroadMix(bare_share=0.6, place_max_objects=5, conjunction_share=0.5, contrast_weights={
+        "colour": 0.2, "kind": 0.4, "side": 0.08, "height": 0.02, "order": 0.05, "label": 0.15, "distractors": 0.1,
+    }),
+    # shapes with every distractor contrast scene a crowd holding a same-coloured other kind (the
+    # target named by colour and kind, as in every crowd): over nine runs of v7zl's recipe the
+    # four-distractor cell stayed at 80-84%, held there by such scenes (8-13 of 39 trials), while
+    # naming colour with kind in the two-object kind scenes (named_kinds, conjunctions) cost the
+    # held-out compositions; this names them so only inside crowds
+    "lookalikes": BroadMix(bare_share=0.6, place_max_objects=5, lookalike_share=1.0, contrast_weights={
         "colour": 0.2, "kind": 0.4, "side": 0.08, "height": 0.02, "order": 0.05, "label": 0.15, "distractors": 0.1,
     }),
     # a stage-1 mix: colour keeps most of its uniform share (v7f, shapes from scratch, lost 40 colour
@@ -293,7 +307,7 @@ def _draw(rng: np.random.Generator, task_mix: float, variant: int, contrast: flo
         from delock.suites.tabletop.generalize import contrast_scene
 
         return contrast_scene(rng, variant, mix.contrast_weights, focus, focus_share, mix.distractor_pairs,
-                              mix.kind_colour_share, mix.conjunction_share)
+                              mix.kind_colour_share, mix.conjunction_share, mix.lookalike_share)
     names = list(FAMILIES)
     weights = np.array([FAMILIES[n][1] for n in names])
     name = names[int(rng.choice(len(names), p=weights / weights.sum()))]
