@@ -1,5 +1,6 @@
-"""The encoder's kind co-training: object labels from the env, their grid targets, the head's loss,
-the labels through the dataset format, `delock pretrain --kind-weight`."""
+"""The encoder's kind and colour co-training: object labels from the env, their grid targets, the
+heads' losses, the labels through the dataset format, `delock pretrain --kind-weight` and
+`--colour-weight`."""
 
 import json
 
@@ -8,12 +9,12 @@ import pytest
 import torch
 
 from delock.backends.tiny import TinyVLA, TinyVLAConfig
-from delock.backends.tiny.model import kind_targets
+from delock.backends.tiny.model import colour_targets, kind_targets
 from delock.data import DemoDataset
 from delock.policy import Observation, TrainBatch
 from delock.suites.tabletop.env import MAX_OBJECTS, TabletopEnv
 from delock.suites.tabletop.scene import Fixture, Goal, Obj, Scene
-from delock.suites.tabletop.world import KIND_CLASSES
+from delock.suites.tabletop.world import COLOURS, KIND_CLASSES
 
 NAN = float("nan")
 WORDS = ("put", "mug", "cup", "on", "plate")
@@ -49,7 +50,7 @@ def test_object_points_land_on_the_objects_pixels_in_both_cameras():
     points = env.object_points()
     assert set(points) == set(obs["images"])
     for cam, p in points.items():
-        assert p.shape == (2, MAX_OBJECTS, 3) and p.dtype == np.float32
+        assert p.shape == (2, MAX_OBJECTS, 4) and p.dtype == np.float32
         assert np.isnan(p[1, 1:]).all() and np.isnan(p[0, 2:]).all()  # no object there
         table = obs["images"][cam][1, 0, 0] if cam == "third_person" else None
         for i in range(2):
@@ -59,6 +60,7 @@ def test_object_points_land_on_the_objects_pixels_in_both_cameras():
                     assert np.abs(pixel.astype(int) - table).sum() > 30, (cam, i, q)
     tp = points["third_person"]
     assert [KIND_CLASSES[int(k)] for k in tp[0, :2, 2]] == ["mug", "carrot"]
+    assert tp[0, 0, 3] == COLOURS.index("red") and tp[0, 1, 3] == -1 and tp[1, 0, 3] == COLOURS.index("blue")
     np.testing.assert_allclose(tp[0, 0, :2], [(1 - 0.7) / 2, (1 - 0.7) / 2], atol=1 / 64)  # row from +y down
     # the wrist camera sees the ball under the end-effector, not the far-away mug
     wrist = points["wrist"]
@@ -133,16 +135,16 @@ def test_tabletop_demos_carry_object_labels_through_save_and_load(tmp_path):
     from delock.suites.tabletop.demos import generate_demos
 
     data = generate_demos("pretrain", 6, seed=3)
-    assert data.meta["object_kinds"] == list(KIND_CLASSES)
+    assert data.meta["object_kinds"] == list(KIND_CLASSES) and data.meta["object_colours"] == list(COLOURS)
     assert set(data.objects) == set(data.images)
     for cam, o in data.objects.items():
-        assert o.shape == (data.num_frames, MAX_OBJECTS, 3)
+        assert o.shape == (data.num_frames, MAX_OBJECTS, 4)
         assert (~np.isnan(o[:, 0, 0])).mean() > 0.5  # the first object is mostly in view
     back = DemoDataset.load(data.save(tmp_path / "d"))
     for cam in data.objects:
         np.testing.assert_array_equal(back.objects[cam], data.objects[cam])
     batch = back.sample_batch(np.random.default_rng(0), 5)
-    assert batch["objects"]["wrist"].shape == (5, MAX_OBJECTS, 3)
+    assert batch["objects"]["wrist"].shape == (5, MAX_OBJECTS, 4)
     kwargs = dict(images=data.images, image_masks=data.image_masks, state=data.state, actions_delta=data.actions_delta,
                   actions_absolute=data.actions_absolute, episode_index=data.episode_index,
                   frame_index=data.frame_index, episodes=data.episodes)
@@ -150,6 +152,13 @@ def test_tabletop_demos_carry_object_labels_through_save_and_load(tmp_path):
         DemoDataset(**kwargs, objects=data.objects, meta={})
     with pytest.raises(ValueError, match="objects are given for cameras"):
         DemoDataset(**kwargs, objects={"wrist": data.objects["wrist"]}, meta=data.meta)
+    with pytest.raises(ValueError, match="object_colours"):
+        DemoDataset(**kwargs, objects=data.objects, meta={"object_kinds": data.meta["object_kinds"]})
+    # labels of datasets made before the colour column (3 columns) still load, without colours
+    three = {c: o[..., :3] for c, o in data.objects.items()}
+    DemoDataset(**kwargs, objects=three, meta={"object_kinds": data.meta["object_kinds"]})
+    with pytest.raises(ValueError, match="columns"):
+        DemoDataset(**kwargs, objects={c: o[..., :2] for c, o in data.objects.items()}, meta=data.meta)
 
 
 def test_pretrain_kind_weight_builds_the_head_and_continues_a_checkpoint_without_one(tmp_path):
@@ -187,3 +196,73 @@ def test_a_generalist_with_a_kind_head_post_trains_and_evaluates(tmp_path, recip
     run = TinyVLA.from_pretrained(tmp_path / "run" / "model")
     torch.testing.assert_close(run.vision.kind_head.weight, base.vision.kind_head.weight)
     main(["eval", "--run", str(tmp_path / "run"), "--trials", "1", "--split", "validation"])
+
+
+def test_colour_targets_mark_each_colour_and_skip_an_object_without_one():
+    points = torch.tensor([[[0.10, 0.10, 1.0, 2.0],    # row 0, col 0: colour 2
+                            [0.10, 0.40, 4.0, 2.0],    # the same cell, the same colour on another kind: one 1
+                            [0.90, 0.60, 0.0, -1.0],   # a food: no colour
+                            [NAN, NAN, NAN, NAN],
+                            [0.99, 0.01, 2.0, 0.0]]])  # row 1, col 0: colour 0
+    t = colour_targets(points, grid=2, colours=3)
+    expected = torch.zeros(1, 4, 3)
+    expected[0, 0, 2] = expected[0, 2, 0] = 1.0
+    torch.testing.assert_close(t, expected)
+    # the kind targets read column 2 of the same points
+    assert kind_targets(points, 2, 5)[0, 0, 1] == 1.0 and kind_targets(points, 2, 5)[0, 0, 4] == 1.0
+    with pytest.raises(ValueError, match="colour indices"):
+        colour_targets(torch.tensor([[[0.5, 0.5, 0.0, 3.0]]]), 2, 3)
+    with pytest.raises(ValueError, match="colour column"):
+        colour_targets(points[..., :3], 2, 3)
+
+
+def _coloured_batch(cfg: TinyVLAConfig, rows: int = 2):
+    batch = _labelled_batch(cfg, {"third_person": [(0.1, 0.1, 1)], "wrist": [(0.8, 0.8, 2), (0.8, 0.2, 0)]}, rows)
+    colour = {"third_person": [1.0, NAN, NAN], "wrist": [0.0, -1.0, NAN]}
+    objects = {c: torch.cat([o, torch.tensor(colour[c]).expand(rows, 3)[..., None]], -1) for c, o in batch.objects.items()}
+    return TrainBatch(batch.obs, batch.prompts, batch.actions, objects=objects)
+
+
+def test_colour_loss_is_the_colour_heads_cross_entropy_beside_the_kind_heads():
+    torch.manual_seed(0)
+    cfg = TinyVLAConfig.preset("debug", words=WORDS, object_kinds=3, object_colours=2)
+    m = TinyVLA(cfg)
+    batch = _coloured_batch(cfg)
+    out = m(batch, torch.Generator().manual_seed(0), heads=("kinds", "colours"))
+    assert set(out) == {"flow", "kinds", "colours"} and out["colours"].shape == (2,)
+    feats = m.encode_images(batch.obs)
+    logits = m.vision.colour_head(feats.tokens).view(2, 2, cfg.grid ** 2, 2)
+    targets = torch.stack([colour_targets(batch.objects[c], cfg.grid, 2) for c in cfg.cameras], 1)
+    assert targets[:, 0].sum() == 2 and targets[:, 1].sum() == 2  # the food (-1) marks nothing
+    manual = torch.nn.functional.binary_cross_entropy_with_logits(logits, targets, reduction="none").sum(-1).mean((1, 2))
+    torch.testing.assert_close(out["colours"], manual)
+    out["colours"].sum().backward()
+    assert m.vision.colour_head.weight.grad.abs().sum() > 0 and m.vision.kind_head.weight.grad is None
+    with pytest.raises(ValueError, match="no colour head"):
+        TinyVLA(TinyVLAConfig.preset("debug", words=WORDS, object_kinds=3))(batch, heads=("colours",))
+    three = {c: o[..., :3] for c, o in batch.objects.items()}
+    with pytest.raises(ValueError, match="no colour labels"):
+        m(TrainBatch(batch.obs, batch.prompts, batch.actions, objects=three), heads=("colours",))
+    with pytest.raises(ValueError, match="object_colours"):
+        TinyVLAConfig.preset("debug", object_colours=-1)
+
+
+def test_pretrain_colour_weight_adds_a_fresh_colour_head_to_a_checkpoint_with_a_kind_head(tmp_path):
+    from delock.cli import main
+    from delock.pretrain import PretrainConfig
+
+    common = ["pretrain", "--episodes", "4", "--batch-size", "4", "--warmup-steps", "1", "--size", "debug",
+              "--kind-weight", "1"]
+    main([*common, "--steps", "2", "--out", str(tmp_path / "k")])
+    main([*common, "--steps", "2", "--colour-weight", "1", "--init", str(tmp_path / "k" / "model"),
+          "--out", str(tmp_path / "kc")])
+    before = TinyVLA.from_pretrained(tmp_path / "k" / "model")
+    model = TinyVLA.from_pretrained(tmp_path / "kc" / "model")
+    assert model.cfg.object_colours == len(COLOURS) and model.cfg.object_kinds == len(KIND_CLASSES)
+    assert not torch.equal(model.vision.kind_head.weight, before.vision.kind_head.weight)  # kept and trained on
+    rows = [json.loads(line) for line in (tmp_path / "kc" / "metrics.jsonl").read_text().splitlines()]
+    assert rows and all(r["colours_loss"] > 0 and r["kinds_loss"] > 0 for r in rows)
+    with pytest.raises(ValueError, match="colour_weight"):
+        PretrainConfig(colour_weight=-1.0)
+    with pytest.raises(ValueError, match="--colour-weight"):
+        PretrainConfig(suite="libero", colour_weight=1.0)

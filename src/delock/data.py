@@ -14,11 +14,14 @@ On disk a dataset is a directory:
                       grounding            float32 (F, 4)       optional: where the goal is now, the
                                                                thing to grasp and where it goes (x, y
                                                                each; privileged, for a grounding loss)
-                      objects_<camera>      float32 (F, M, 3)    optional: each object's place in that
-                                                               camera's image (row, col as fractions)
-                                                               and its kind's index in the manifest's
-                                                               meta["object_kinds"]; NaN: none there
-                                                               (privileged, for the encoder's kind loss)
+                      objects_<camera>      float32 (F, M, 3|4)  optional: each object's place in that
+                                                               camera's image (row, col as fractions),
+                                                               its kind's index in the manifest's
+                                                               meta["object_kinds"] and (a 4th column)
+                                                               its colour's in meta["object_colours"]
+                                                               (-1: none); NaN: no object there
+                                                               (privileged, for the encoder's kind and
+                                                               colour losses)
                       goal_place_<camera>   float32 (F, 2)       optional: where the thing to grasp is in
                                                                that camera's image (row, col as
                                                                fractions); NaN: held, or not in view
@@ -88,6 +91,11 @@ class DemoDataset:
                 raise ValueError(f"objects are given for cameras {sorted(self.objects)}, the images are {sorted(self.images)}")
             if "object_kinds" not in self.meta:
                 raise ValueError("object labels need meta['object_kinds'] (the kinds their indices name)")
+            columns = {a.shape[-1] for a in self.objects.values()}
+            if columns not in ({3}, {4}):
+                raise ValueError(f"object labels have {sorted(columns)} columns; expected 3 (row, col, kind) or 4 (+ colour)")
+            if columns == {4} and "object_colours" not in self.meta:
+                raise ValueError("colour labels need meta['object_colours'] (the colours their indices name)")
         for name, a in [*self.images.items(), *self.image_masks.items(), *(self.objects or {}).items(),
                         *(self.goal_places or {}).items(),
                         ("actions_delta", self.actions_delta), ("actions_absolute", self.actions_absolute),

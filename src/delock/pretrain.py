@@ -77,6 +77,10 @@ class PretrainConfig:
     # the encoder's kind loss weight where the demos label objects (0: none, no kind head; model card
     # "What the encoder hands on"): each image token must say which kinds stand in its cell
     kind_weight: float = 0.0
+    # the encoder's colour loss weight, likewise (0: none, no colour head; model card "Screening
+    # stage-2 changes by fine-tuning"): each image token must say which colours stand in its cell,
+    # one linear read-out for a colour on every kind
+    colour_weight: float = 0.0
     # the action expert's pointing loss weight where the demos say where the thing to grasp is in
     # each image (0: none; model card "A contrast focus, and a pointing loss"): its first
     # cross-attention head must attend there
@@ -122,6 +126,8 @@ class PretrainConfig:
             raise ValueError(f"grounding_weight must be >= 0, got {self.grounding_weight}")
         if self.kind_weight < 0:
             raise ValueError(f"kind_weight must be >= 0, got {self.kind_weight}")
+        if self.colour_weight < 0:
+            raise ValueError(f"colour_weight must be >= 0, got {self.colour_weight}")
         if self.pointing_weight < 0:
             raise ValueError(f"pointing_weight must be >= 0, got {self.pointing_weight}")
         if not 0.0 <= self.first_frame_share <= 1.0:
@@ -130,6 +136,7 @@ class PretrainConfig:
             raise ValueError(f"grip_frame_share must be in [0, 1 - first_frame_share], got {self.grip_frame_share}")
         suite = get_suite(self.suite)
         for weight, label, flag, what in ((self.kind_weight, "objects", "--kind-weight", "object labels"),
+                                          (self.colour_weight, "objects", "--colour-weight", "object labels"),
                                           (self.pointing_weight, "goal_places", "--pointing-weight", "goal places")):
             if weight > 0 and label not in suite.demo_labels:
                 raise ValueError(f"{flag} {weight}: the {self.suite} demos carry no {what}")
@@ -214,8 +221,8 @@ def vocabulary(prompts) -> tuple[str, ...]:
 
 def co_trained_loss(weights: dict[str, float]):
     """loss_fn for the trainer: flow loss + Σ weight · loss of each co-training head named
-    ("grounding": the prefix's localisation head; "kinds": the encoder's kind head; "pointing": the
-    expert's first cross-attention head on the thing to grasp)."""
+    ("grounding": the prefix's localisation head; "kinds": the encoder's kind head; "colours": its
+    colour head; "pointing": the expert's first cross-attention head on the thing to grasp)."""
     if not weights or any(not w > 0 for w in weights.values()):
         raise ValueError(f"co-training weights must be > 0, got {weights}")
     heads = tuple(weights)
@@ -235,16 +242,23 @@ def grounded_flow_loss(weight: float):
     return co_trained_loss({"grounding": weight})
 
 
-def with_kind_head(model: TinyVLA, cfg: TinyVLAConfig) -> TinyVLA:
-    """`model`'s weights in a model of `cfg`, which differs from its config in `object_kinds` only:
-    the kind head starts fresh (or is dropped)."""
-    if dataclasses.replace(model.cfg, object_kinds=cfg.object_kinds) != cfg:
-        raise ValueError("with_kind_head: the configs differ in more than object_kinds")
+# The encoder's co-training heads a continued run may add or drop: config field -> parameter prefix.
+ENCODER_HEADS = {"object_kinds": "vision.kind_head.", "object_colours": "vision.colour_head."}
+
+
+def with_encoder_heads(model: TinyVLA, cfg: TinyVLAConfig) -> TinyVLA:
+    """`model`'s weights in a model of `cfg`, which differs from its config in the encoder heads'
+    sizes only (`ENCODER_HEADS`): a head whose size changes starts fresh (or is dropped)."""
+    same = dataclasses.replace(model.cfg, **{f: getattr(cfg, f) for f in ENCODER_HEADS})
+    if same != cfg:
+        raise ValueError(f"with_encoder_heads: the configs differ in more than {', '.join(ENCODER_HEADS)}")
     fresh = TinyVLA(cfg)
-    own = {k: v for k, v in model.state_dict().items() if not k.startswith("vision.kind_head.")}
-    head = {k: v for k, v in fresh.state_dict().items() if k.startswith("vision.kind_head.")}
+    renewed = tuple(p for f, p in ENCODER_HEADS.items() if getattr(model.cfg, f) != getattr(cfg, f))
+    own = {k: v for k, v in model.state_dict().items() if not k.startswith(renewed)}
+    head = {k: v for k, v in fresh.state_dict().items() if k.startswith(renewed)}
     fresh.load_state_dict(own | head)
     return fresh
+
 
 
 def machine() -> str:
@@ -295,17 +309,22 @@ def pretrain_on(cfg: PretrainConfig, data, t_data: float, t0: float) -> Path:
     if cfg.grounding_weight > 0 and not grounded:
         print(f"  the {cfg.suite} demos carry no grounding labels: training on the flow loss alone")
     kinds = cfg.kind_weight > 0  # the suite's demos carry object labels (checked in PretrainConfig)
+    colours = cfg.colour_weight > 0
+    if colours and "object_colours" not in data.meta:
+        raise ValueError("--colour-weight: these demos' object labels carry no colours (made before they did?)")
     sizes = {k: v for k, v in (("stem_channels", cfg.stem_channels), ("token_merge", cfg.token_merge),
                                ("expert_width", cfg.expert_width)) if v is not None}
     model_cfg = TinyVLAConfig.preset(cfg.size, words=words, **data_shapes(data), **sizes,
                                      grounding_dim=data.grounding.shape[1] if grounded else 0,
-                                     object_kinds=len(data.meta["object_kinds"]) if kinds else 0)
+                                     object_kinds=len(data.meta["object_kinds"]) if kinds else 0,
+                                     object_colours=len(data.meta["object_colours"]) if colours else 0)
     if cfg.init is None:
         model = TinyVLA(model_cfg)
     else:
         model = TINY.load_base(cfg.init)
-        if model.cfg != model_cfg and dataclasses.replace(model.cfg, object_kinds=model_cfg.object_kinds) == model_cfg:
-            model = with_kind_head(model, model_cfg)  # a checkpoint without the kind head gets a fresh one
+        heads_of = {f: getattr(model_cfg, f) for f in ENCODER_HEADS}
+        if model.cfg != model_cfg and dataclasses.replace(model.cfg, **heads_of) == model_cfg:
+            model = with_encoder_heads(model, model_cfg)  # a checkpoint without a head gets a fresh one
         if model.cfg != model_cfg:
             differ = [f"{f.name}: {getattr(model.cfg, f.name)!r} there, {getattr(model_cfg, f.name)!r} here"
                       for f in dataclasses.fields(model_cfg) if getattr(model.cfg, f.name) != getattr(model_cfg, f.name)]
@@ -317,6 +336,7 @@ def pretrain_on(cfg: PretrainConfig, data, t_data: float, t0: float) -> Path:
     out = Path(cfg.out)
     weights = {"grounding": cfg.grounding_weight} if grounded else {}
     weights |= {"kinds": cfg.kind_weight} if kinds else {}
+    weights |= {"colours": cfg.colour_weight} if colours else {}
     weights |= {"pointing": cfg.pointing_weight} if cfg.pointing_weight > 0 else {}
     loss = {"loss_fn": co_trained_loss(weights)} if weights else {}
     batches = DatasetBatches([data], action_repr=cfg.action_repr, horizon=model_cfg.horizon,

@@ -39,6 +39,9 @@ class TinyVLAConfig:
     # Kind head on the encoder's tokens (pi0.5's detection co-training, in miniature): which object
     # kinds stand in each token's image cell, `object_kinds` classes (0 = no head). Pre-training only.
     object_kinds: int = 0
+    # Colour head beside it: which colours stand in each token's image cell, `object_colours`
+    # classes (0 = no head), one code for a colour whatever kind wears it. Pre-training only.
+    object_colours: int = 0
 
     def __post_init__(self) -> None:
         if not self.cameras:
@@ -57,6 +60,8 @@ class TinyVLAConfig:
             raise ValueError(f"grounding_dim must be >= 0, got {self.grounding_dim}")
         if self.object_kinds < 0:
             raise ValueError(f"object_kinds must be >= 0, got {self.object_kinds}")
+        if self.object_colours < 0:
+            raise ValueError(f"object_colours must be >= 0, got {self.object_colours}")
         for name in ("state_dim", "action_dim", "horizon", "max_prompt_len", "mlp_ratio", "prefix_depth", "expert_depth"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")

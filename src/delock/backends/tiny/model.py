@@ -44,7 +44,7 @@ from delock.checkpoint import (CheckpointError, atomic_write_bytes, atomic_write
 from delock.flow import flow_matching_pair, sample_flow_time
 from delock.policy import Observation, PrefixAttention, TrainBatch
 
-CO_TRAINING_HEADS = ("grounding", "kinds", "pointing")  # `TinyVLA.co_training_losses`
+CO_TRAINING_HEADS = ("grounding", "kinds", "colours", "pointing")  # `TinyVLA.co_training_losses`
 VLM_LORA_PATTERN = r"prefix\.blocks\.\d+\.(attn\.(q|k|v|o)_proj|mlp\.(up|down)_proj)"
 EXPERT_LORA_PATTERN = r"expert\.blocks\.\d+\.((self_attn|cross_attn)\.(q|k|v|o)_proj|mlp\.(up|down)_proj)"
 
@@ -169,6 +169,8 @@ class VisionEncoder(nn.Module):
             self.merge = nn.Linear(cfg.token_merge ** 2 * cfg.width, cfg.width)
         if cfg.object_kinds:
             self.kind_head = nn.Linear(cfg.width, cfg.object_kinds)  # on the handed-on tokens; not in forward
+        if cfg.object_colours:
+            self.colour_head = nn.Linear(cfg.width, cfg.object_colours)  # likewise
 
     def forward(self, images: Tensor) -> Tensor:
         """(N, 3, H, W) float in [-1, 1] -> (N, (vision_grid / token_merge)², width)."""
@@ -198,21 +200,39 @@ class Prefix:
 
 
 def kind_targets(points: Tensor, grid: int, kinds: int) -> Tensor:
-    """Which kinds stand in each cell of a grid × grid image: (B, M, 3) object points (row, col as
-    fractions of the image side, kind index; NaN rows: no object) -> (B, grid², kinds) of 0/1."""
+    """Which kinds stand in each cell of a grid × grid image: (B, M, 3 or 4) object points (row,
+    col as fractions of the image side, kind index[, colour index]; NaN rows: no object) ->
+    (B, grid², kinds) of 0/1."""
+    return _cell_targets(points, grid, kinds, 2, "kind")
+
+
+def colour_targets(points: Tensor, grid: int, colours: int) -> Tensor:
+    """Which colours stand in each cell of a grid × grid image: (B, M, 4) object points (row, col,
+    kind index, colour index, -1 for an object without a colour; NaN rows: no object) ->
+    (B, grid², colours) of 0/1."""
+    if points.shape[-1] < 4:
+        raise ValueError("colour targets need object points with a colour column (row, col, kind, colour)")
+    return _cell_targets(points, grid, colours, 3, "colour", uncoloured=True)
+
+
+def _cell_targets(points: Tensor, grid: int, classes: int, column: int, what: str, uncoloured: bool = False) -> Tensor:
+    """(B, grid², classes) of 0/1: which classes (column `column` of the points) stand in each cell;
+    with `uncoloured`, a class index of -1 marks an object that has none."""
     batch = points.shape[0]
     seen = ~torch.isnan(points).any(-1)
     safe = points.nan_to_num(0.0)
     row = (safe[..., 0] * grid).floor().long().clamp(0, grid - 1)
     col = (safe[..., 1] * grid).floor().long().clamp(0, grid - 1)
-    kind = safe[..., 2].long()
-    if bool(((kind < 0) | (kind >= kinds))[seen].any()):
-        raise ValueError(f"object kind indices must lie in [0, {kinds}), the kind head's classes")
-    out = torch.zeros(batch, grid * grid * kinds, dtype=torch.float32, device=points.device)
-    index = (row * grid + col) * kinds + kind
+    label = safe[..., column].long()
+    if uncoloured:
+        seen = seen & (label != -1)
+    if bool(((label < 0) | (label >= classes))[seen].any()):
+        raise ValueError(f"object {what} indices must lie in [0, {classes}), the {what} head's classes")
+    out = torch.zeros(batch, grid * grid * classes, dtype=torch.float32, device=points.device)
+    index = (row * grid + col) * classes + label
     # amax: an unseen row adds a 0 (at index 0), which never clears a seen object's 1
     out.scatter_reduce_(1, torch.where(seen, index, 0), seen.float(), reduce="amax")
-    return out.view(batch, grid * grid, kinds)
+    return out.view(batch, grid * grid, classes)
 
 
 def time_periods(dim: int) -> Tensor:
@@ -403,7 +423,8 @@ class TinyVLA(nn.Module):
                            heads: Sequence[str] = ()) -> dict[str, Tensor]:
         """Per-sample losses of one forward: "flow", and those of the co-training `heads` named
         ("grounding": the prefix's localisation regression; "kinds": the encoder's kind head;
-        "pointing": the expert's first cross-attention head on the thing to grasp)."""
+        "colours": its colour head; "pointing": the expert's first cross-attention head on the thing
+        to grasp)."""
         unknown = set(heads) - set(CO_TRAINING_HEADS)
         if unknown:
             raise ValueError(f"unknown co-training heads {sorted(unknown)}; this model has {', '.join(CO_TRAINING_HEADS)}")
@@ -421,6 +442,14 @@ class TinyVLA(nn.Module):
                 raise ValueError("this model has no kind head (object_kinds = 0)")
             if batch.objects is None:
                 raise ValueError("the batch has no object labels (data generated without them?)")
+            missing = [c for c in self.cfg.cameras if c not in batch.objects]
+            if missing:
+                raise ValueError(f"the batch has no object labels for cameras {missing}")
+        if "colours" in heads:
+            if not self.cfg.object_colours:
+                raise ValueError("this model has no colour head (object_colours = 0)")
+            if batch.objects is None or any(batch.objects[c].shape[-1] < 4 for c in self.cfg.cameras if c in batch.objects):
+                raise ValueError("the batch has no colour labels (object labels of 4 columns; data generated without them?)")
             missing = [c for c in self.cfg.cameras if c not in batch.objects]
             if missing:
                 raise ValueError(f"the batch has no object labels for cameras {missing}")
@@ -443,6 +472,8 @@ class TinyVLA(nn.Module):
             out["grounding"] = err.sum(1) / known.sum(1).clamp_min(1)
         if "kinds" in heads:
             out["kinds"] = self.kind_loss(features, batch.objects)
+        if "colours" in heads:
+            out["colours"] = self.colour_loss(features, batch.objects)
         return out
 
     def kind_loss(self, features: ImageFeatures, objects: Mapping[str, Tensor]) -> Tensor:
@@ -451,11 +482,21 @@ class TinyVLA(nn.Module):
         cameras (every camera's image, given to the policy or not: each is a real rendering)."""
         if not self.cfg.object_kinds:
             raise ValueError("this model has no kind head (object_kinds = 0)")
-        batch, g, k = features.tokens.shape[0], self.cfg.grid, self.cfg.object_kinds
-        cams = self.cfg.cameras
-        logits = self.vision.kind_head(features.tokens).view(batch, len(cams), g * g, k)
+        return self._cell_loss(self.vision.kind_head, features, objects, self.cfg.object_kinds, kind_targets)
+
+    def colour_loss(self, features: ImageFeatures, objects: Mapping[str, Tensor]) -> Tensor:
+        """As `kind_loss`, for the colour head against which colours stand in each token's cell
+        (`colour_targets`): one linear read-out of a colour for every kind."""
+        if not self.cfg.object_colours:
+            raise ValueError("this model has no colour head (object_colours = 0)")
+        return self._cell_loss(self.vision.colour_head, features, objects, self.cfg.object_colours, colour_targets)
+
+    def _cell_loss(self, head: nn.Module, features: ImageFeatures, objects: Mapping[str, Tensor], classes: int,
+                   targets_of) -> Tensor:
+        batch, g, cams = features.tokens.shape[0], self.cfg.grid, self.cfg.cameras
+        logits = head(features.tokens).view(batch, len(cams), g * g, classes)
         device = features.tokens.device
-        targets = torch.stack([kind_targets(objects[c].to(device, torch.float32), g, k) for c in cams], dim=1)
+        targets = torch.stack([targets_of(objects[c].to(device, torch.float32), g, classes) for c in cams], dim=1)
         bce = F.binary_cross_entropy_with_logits(logits, targets, reduction="none")
         return bce.sum(-1).mean(dim=(1, 2))
 

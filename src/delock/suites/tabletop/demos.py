@@ -15,7 +15,7 @@ from delock.suites.tabletop.config import SuiteConfig
 from delock.suites.tabletop.env import ACTION_DIM, MAX_OBJECTS, SOURCES, STATE_DIM, VARIANT_STRIDE, TabletopEnv
 from delock.suites.tabletop.expert import SLIP_PHASES, commands_to_actions, expert_commands, slip_grip
 from delock.suites.tabletop.setup import DEFAULT
-from delock.suites.tabletop.world import KIND_CLASSES
+from delock.suites.tabletop.world import COLOURS, KIND_CLASSES
 
 _FRAME_KEYS = ("state", "actions_delta", "actions_absolute")  # (F, 3) each; plus grounding (F, 4), objects, goal places
 
@@ -74,7 +74,7 @@ def _rollout_batch(env: TabletopEnv, seeds: np.ndarray, condition, rng: np.rando
         scratch |= {f"image_masks_{c}": np.empty((horizon, n), bool) for c in obs["image_masks"]}
         scratch |= {k: np.empty((horizon, n, 3), np.float32) for k in _FRAME_KEYS}
         scratch["grounding"] = np.empty((horizon, n, 4), np.float32)
-        scratch |= {f"objects_{c}": np.empty((horizon, n, MAX_OBJECTS, 3), np.float32) for c in obs["images"]}
+        scratch |= {f"objects_{c}": np.empty((horizon, n, MAX_OBJECTS, 4), np.float32) for c in obs["images"]}
         scratch |= {f"goal_place_{c}": np.empty((horizon, n, 2), np.float32) for c in obs["images"]}
     phase, reach, budget = _slip_plan(env, seeds)
     slipped = np.zeros(n, dtype=bool)
@@ -167,6 +167,6 @@ def generate_demos(source: str, episodes: int, seed: int = 0, config: SuiteConfi
         episodes=metas, grounding=cols["grounding"],
         objects={c: cols[f"objects_{c}"] for c in spec.CAMERAS},
         goal_places={c: cols[f"goal_place_{c}"] for c in spec.CAMERAS},
-        meta={"suite": "tabletop", "object_kinds": list(KIND_CLASSES), "source": source, "seed": int(seed), "condition": cond,
+        meta={"suite": "tabletop", "object_kinds": list(KIND_CLASSES), "object_colours": list(COLOURS), "source": source, "seed": int(seed), "condition": cond,
               "expert_failures": failed, "config": asdict(config), "state_dim": STATE_DIM, "action_dim": ACTION_DIM},
     )

@@ -33,7 +33,7 @@ from delock.suites.tabletop.scene import GOAL_KINDS, Scene
 from delock.suites.tabletop import palette
 from delock.suites.tabletop.setup import IDENTITY_VIEW, Setup, appearance, setup_arrays, view_points, view_source
 from delock.suites.tabletop.sprites import OBJECT_ID, door_bin
-from delock.suites.tabletop.world import (ALL_KINDS, BODIES, EE_BOUND, FIXTURES, HANDLE_TOL, KIND_CLASSES, SHADOW_OFFSET,
+from delock.suites.tabletop.world import (ALL_KINDS, BODIES, COLOURS, EE_BOUND, FIXTURES, HANDLE_TOL, KIND_CLASSES, SHADOW_OFFSET,
                                            STACK_OFFSET, STACK_TOL)
 
 ACTION_DIM = 3
@@ -101,6 +101,7 @@ class TabletopEnv:
         self.obj_block = np.zeros((n, MAX_OBJECTS), dtype=bool)
         self.obj_sprite = np.zeros((n, MAX_OBJECTS), dtype=np.int64)
         self.obj_kind = np.full((n, MAX_OBJECTS), -1, dtype=np.int64)  # index into KIND_CLASSES
+        self.obj_colour = np.full((n, MAX_OBJECTS), -1, dtype=np.int64)  # index into COLOURS; -1: none (a food)
         self.obj_below = np.full((n, MAX_OBJECTS), -1)
         self.fix_present = np.zeros((n, MAX_FIXTURES), dtype=bool)
         self.fix_pos = np.zeros((n, MAX_FIXTURES, 2))
@@ -246,6 +247,7 @@ class TabletopEnv:
             self.obj_block[i, k] = o.kind == "block"
             self.obj_sprite[i, k] = OBJECT_ID[(o.kind, o.colour)]
             self.obj_kind[i, k] = KIND_CLASSES.index(o.kind)
+            self.obj_colour[i, k] = COLOURS.index(o.colour) if o.colour is not None else -1
         for k, f in enumerate(sc.fixtures):
             self.fix_present[i, k] = True
             self.fix_pos[i, k] = f.pos
@@ -300,17 +302,19 @@ class TabletopEnv:
         return np.concatenate([subject, dest], axis=1)
 
     def object_points(self) -> dict[str, np.ndarray]:
-        """Where each object is in each camera's current image, and what kind it is: per camera
-        (n, MAX_OBJECTS, 3) float32 of (row, col) as fractions of the image side and the kind's
-        index in KIND_CLASSES; NaN where there is no object or it lies outside the image.
+        """Where each object is in each camera's current image, what kind it is and its colour: per
+        camera (n, MAX_OBJECTS, 4) float32 of (row, col) as fractions of the image side, the kind's
+        index in KIND_CLASSES and the colour's in COLOURS (-1: none, a food); NaN where there is no
+        object or it lies outside the image.
 
-        Privileged labels for the encoder's co-training (which kind stands in which image cell:
-        `TinyVLA.kind_loss`), never a policy input. Valid for the last observation returned.
+        Privileged labels for the encoder's co-training (which kind and which colour stand in
+        which image cell: `TinyVLA.kind_loss`, `colour_loss`), never a policy input. Valid for the
+        last observation returned.
         """
         out = {}
         for name, rc in self._image_places(self.obj_pos).items():
             seen = self.obj_present & ~np.isnan(rc[..., 0])
-            points = np.concatenate([rc, self.obj_kind[..., None]], axis=-1).astype(np.float32)
+            points = np.concatenate([rc, self.obj_kind[..., None], self.obj_colour[..., None]], axis=-1).astype(np.float32)
             points[~seen] = np.nan
             out[name] = points
         return out
