@@ -5,7 +5,10 @@ move its weakest cells is not worth it. This rolls out, at the suite's sampler, 
 distractor cells (split, as `crowd_lookalikes.py` does, by whether a same-coloured distractor of
 another kind stands in the scene), every declared held-out composition (what every way of naming
 colour with kind so far has cost), and the cells whose mean rate over the given reports lies under
-`--under` (default: under 90% on the reports' mean). It prints one table row per group and writes
+`--under` (default: under 90% on the reports' mean); and, on the crowds with a same-coloured other
+kind, how often the prefix's grounding head points nearer the target than any other object on the
+first frame (`grounding_cells.nearer_target`: whether the words are read, before any acting). It
+prints one table row per group and writes
 the per-cell successes as JSON, so that two candidates read this way can be set side by side.
 
     python experiments/screen_cells.py --checkpoint runs/x/model --weak docs/results/generalize-v7zr-val100/generalize.json \\
@@ -24,10 +27,13 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from delock.backends.tiny import TinyVLA
+from delock.backends.tiny.generalist import GENERALIST
 from delock.checkpoint import atomic_write_json
 from delock.evaluate import EvalConfig
 from delock.generalize import checkpoint_policy, evaluate_cells
 from delock.suites.tabletop.generalize import ATTRIBUTES, cell_scene, cells, scene_rng
+from grounding_cells import nearer_target  # experiments/, beside this script
 
 
 def weak_cells(reports: list[Path], under: float) -> list[str]:
@@ -72,12 +78,18 @@ def main() -> None:
     policy, suite = checkpoint_policy(Path(args.checkpoint) if args.checkpoint else None, cfg)
     results = {r.cell.name: r for r in evaluate_cells(policy, chosen, args.trials, suite, cfg, split=args.split)}
 
-    crowd_ok = crowd_n = 0
+    crowd_ok = crowd_n = head_ok = 0
+    model = TinyVLA.from_pretrained(args.checkpoint or GENERALIST).eval()
+    grounded = model.cfg.grounding_dim > 0
     for c in groups["distractors"]:
         ok = results[c.name].per_trial
-        look = [lookalike_in_crowd(cell_scene(c, scene_rng(c, t, args.split))) for t in range(args.trials)]
+        scenes = [cell_scene(c, scene_rng(c, t, args.split)) for t in range(args.trials)]
+        look = [lookalike_in_crowd(s) for s in scenes]
         crowd_ok += sum(o for o, m in zip(ok, look) if m)
         crowd_n += sum(look)
+        if grounded and any(look):
+            with torch.no_grad():
+                head_ok += int(nearer_target(model, [s for s, m in zip(scenes, look) if m], suite).sum())
     print(f"checkpoint {args.checkpoint or 'shipped'}, {args.trials} {args.split} trials per cell, the suite's sampler\n")
     print("| group | cells | at ≥ 85% | successes |")
     print("|---|---|---|---|")
@@ -87,11 +99,14 @@ def main() -> None:
             print(f"| {name} | {len(rs)} | {sum(r.rate >= 0.85 for r in rs)} | "
                   f"{sum(r.successes for r in rs)} / {sum(r.trials for r in rs)} |")
     print(f"| crowd, a same-coloured other kind beside the target | – | – | {crowd_ok} / {crowd_n} |")
+    if grounded:
+        print(f"| the same crowds: grounding head nearer the target (first frame) | – | – | {head_ok} / {crowd_n} |")
     print("\n" + ", ".join(f"{n} {r.successes}" for n, r in results.items()))
     if args.out:
         atomic_write_json(args.out, {"checkpoint": args.checkpoint, "split": args.split, "trials": args.trials,
                                      "groups": {k: [c.name for c in v] for k, v in groups.items()},
                                      "crowd_lookalike": [crowd_ok, crowd_n],
+                                     "crowd_lookalike_head": [head_ok, crowd_n] if grounded else None,
                                      "successes": {n: r.successes for n, r in results.items()}})
 
 

@@ -266,3 +266,60 @@ def test_pretrain_colour_weight_adds_a_fresh_colour_head_to_a_checkpoint_with_a_
         PretrainConfig(colour_weight=-1.0)
     with pytest.raises(ValueError, match="--colour-weight"):
         PretrainConfig(suite="libero", colour_weight=1.0)
+
+
+def test_word_cell_loss_grounds_each_kind_and_colour_word_in_its_own_cells():
+    from delock.backends.tiny.model import word_classes
+
+    torch.manual_seed(0)
+    words = ("put", "red", "blue", "mug", "cup", "on", "plate")
+    cfg = TinyVLAConfig.preset("debug", words=words, kind_words=("mug", "cup", "block"), colour_words=("red", "blue"))
+    m = TinyVLA(cfg)
+    table = word_classes(m.tokenizer, cfg.kind_words, cfg.colour_words)
+    assert [int(table[m.tokenizer.index[w]]) for w in ("mug", "cup", "red", "blue", "put")] == [0, 1, 3, 4, -1]
+    batch = _coloured_batch(cfg)  # third person: kind 1 (cup), colour 1 (blue) in cell 0; wrist: kinds 2, 0
+    batch = TrainBatch(batch.obs, ("put blue cup on plate", "put plate"), batch.actions, objects=batch.objects)
+    out = m(batch, torch.Generator().manual_seed(0), heads=("words",))
+    assert set(out) == {"flow", "words"} and out["words"].shape == (2,)
+    assert out["words"][1] == 0  # "put plate" names no kind and no colour
+    # by hand: the prompt's "blue" and "cup" tokens against every image token of the prefix output
+    feats = m.encode_images(batch.obs)
+    tokens, _, _ = m.prefix_tokens(feats, batch.prompts, batch.obs.state)
+    logits = m.word_cell_logits(tokens, batch.prompts)[0]
+    n = cfg.grid ** 2
+    ids = m.tokenizer(["put blue cup on plate"])[0][0]
+    pos = {w: int((ids == m.tokenizer.index[w]).nonzero()) for w in ("blue", "cup")}
+    cup = torch.cat([kind_targets(batch.objects[c][:1], cfg.grid, 3)[0, :, 1] for c in cfg.cameras])
+    blue = torch.cat([colour_targets(batch.objects[c][:1], cfg.grid, 2)[0, :, 1] for c in cfg.cameras])
+    assert cup.sum() == 1 and cup[0] == 1 and blue.sum() == 1 and blue[0] == 1
+    bce = torch.nn.functional.binary_cross_entropy_with_logits
+    manual = (bce(logits[pos["blue"]], blue) + bce(logits[pos["cup"]], cup)) / 2
+    torch.testing.assert_close(out["words"][0], manual)
+    assert logits.shape == (cfg.max_prompt_len, 2 * n)
+    out["words"][0].backward()
+    assert m.prefix.word_cell_head.weight.grad.abs().sum() > 0 and m.prefix.blocks[0].attn.q_proj.weight.grad.abs().sum() > 0
+    assert m.vision.stem[0].weight.grad.abs().sum() > 0 and m.expert.action_out.weight.grad is None
+    with pytest.raises(ValueError, match="no word-cell head"):
+        TinyVLA(TinyVLAConfig.preset("debug", words=words))(batch, heads=("words",))
+    three = {c: o[..., :3] for c, o in batch.objects.items()}
+    with pytest.raises(ValueError, match="colour labels"):
+        m(TrainBatch(batch.obs, batch.prompts, batch.actions, objects=three), heads=("words",))
+    with pytest.raises(ValueError, match="name no word"):
+        TinyVLAConfig.preset("debug", words=("put",), kind_words=("mug",))
+
+
+def test_pretrain_word_weight_adds_the_word_cell_head_from_the_demos_label_classes(tmp_path):
+    from delock.cli import main
+    from delock.pretrain import PretrainConfig
+
+    common = ["pretrain", "--episodes", "4", "--batch-size", "4", "--warmup-steps", "1", "--size", "debug"]
+    main([*common, "--steps", "2", "--out", str(tmp_path / "plain")])
+    main([*common, "--steps", "2", "--word-weight", "1", "--init", str(tmp_path / "plain" / "model"),
+          "--out", str(tmp_path / "w")])
+    model = TinyVLA.from_pretrained(tmp_path / "w" / "model")
+    assert model.cfg.kind_words == KIND_CLASSES and model.cfg.colour_words == COLOURS
+    assert hasattr(model.prefix, "word_cell_head")
+    rows = [json.loads(line) for line in (tmp_path / "w" / "metrics.jsonl").read_text().splitlines()]
+    assert rows and all(r["words_loss"] > 0 for r in rows)
+    with pytest.raises(ValueError, match="word_weight"):
+        PretrainConfig(word_weight=-1.0)

@@ -81,6 +81,10 @@ class PretrainConfig:
     # stage-2 changes by fine-tuning"): each image token must say which colours stand in its cell,
     # one linear read-out for a colour on every kind
     colour_weight: float = 0.0
+    # the prefix's word-cell loss weight, likewise (0: none, no head; model card "Screening stage-2
+    # changes by fine-tuning"): each prompt word that names a kind or a colour must pick out the
+    # image cells where it stands (`TinyVLA.word_cell_loss`)
+    word_weight: float = 0.0
     # the action expert's pointing loss weight where the demos say where the thing to grasp is in
     # each image (0: none; model card "A contrast focus, and a pointing loss"): its first
     # cross-attention head must attend there
@@ -128,6 +132,8 @@ class PretrainConfig:
             raise ValueError(f"kind_weight must be >= 0, got {self.kind_weight}")
         if self.colour_weight < 0:
             raise ValueError(f"colour_weight must be >= 0, got {self.colour_weight}")
+        if self.word_weight < 0:
+            raise ValueError(f"word_weight must be >= 0, got {self.word_weight}")
         if self.pointing_weight < 0:
             raise ValueError(f"pointing_weight must be >= 0, got {self.pointing_weight}")
         if not 0.0 <= self.first_frame_share <= 1.0:
@@ -137,6 +143,7 @@ class PretrainConfig:
         suite = get_suite(self.suite)
         for weight, label, flag, what in ((self.kind_weight, "objects", "--kind-weight", "object labels"),
                                           (self.colour_weight, "objects", "--colour-weight", "object labels"),
+                                          (self.word_weight, "objects", "--word-weight", "object labels"),
                                           (self.pointing_weight, "goal_places", "--pointing-weight", "goal places")):
             if weight > 0 and label not in suite.demo_labels:
                 raise ValueError(f"{flag} {weight}: the {self.suite} demos carry no {what}")
@@ -222,7 +229,7 @@ def vocabulary(prompts) -> tuple[str, ...]:
 def co_trained_loss(weights: dict[str, float]):
     """loss_fn for the trainer: flow loss + Σ weight · loss of each co-training head named
     ("grounding": the prefix's localisation head; "kinds": the encoder's kind head; "colours": its
-    colour head; "pointing": the expert's first cross-attention head on the thing to grasp)."""
+    colour head; "words": the prefix's word-cell head; "pointing": the expert's first cross-attention head on the thing to grasp)."""
     if not weights or any(not w > 0 for w in weights.values()):
         raise ValueError(f"co-training weights must be > 0, got {weights}")
     heads = tuple(weights)
@@ -242,18 +249,19 @@ def grounded_flow_loss(weight: float):
     return co_trained_loss({"grounding": weight})
 
 
-# The encoder's co-training heads a continued run may add or drop: config field -> parameter prefix.
-ENCODER_HEADS = {"object_kinds": "vision.kind_head.", "object_colours": "vision.colour_head."}
+# The co-training heads a continued run may add or drop: config field -> parameter prefix.
+CO_TRAINING_HEAD_FIELDS = {"object_kinds": "vision.kind_head.", "object_colours": "vision.colour_head.",
+                           "kind_words": "prefix.word_cell_head.", "colour_words": "prefix.word_cell_head."}
 
 
-def with_encoder_heads(model: TinyVLA, cfg: TinyVLAConfig) -> TinyVLA:
-    """`model`'s weights in a model of `cfg`, which differs from its config in the encoder heads'
-    sizes only (`ENCODER_HEADS`): a head whose size changes starts fresh (or is dropped)."""
-    same = dataclasses.replace(model.cfg, **{f: getattr(cfg, f) for f in ENCODER_HEADS})
+def with_fresh_heads(model: TinyVLA, cfg: TinyVLAConfig) -> TinyVLA:
+    """`model`'s weights in a model of `cfg`, which differs from its config in the co-training heads'
+    fields only (`CO_TRAINING_HEAD_FIELDS`): a head whose field changes starts fresh (or is dropped)."""
+    same = dataclasses.replace(model.cfg, **{f: getattr(cfg, f) for f in CO_TRAINING_HEAD_FIELDS})
     if same != cfg:
-        raise ValueError(f"with_encoder_heads: the configs differ in more than {', '.join(ENCODER_HEADS)}")
+        raise ValueError(f"with_fresh_heads: the configs differ in more than {', '.join(CO_TRAINING_HEAD_FIELDS)}")
     fresh = TinyVLA(cfg)
-    renewed = tuple(p for f, p in ENCODER_HEADS.items() if getattr(model.cfg, f) != getattr(cfg, f))
+    renewed = tuple(p for f, p in CO_TRAINING_HEAD_FIELDS.items() if getattr(model.cfg, f) != getattr(cfg, f))
     own = {k: v for k, v in model.state_dict().items() if not k.startswith(renewed)}
     head = {k: v for k, v in fresh.state_dict().items() if k.startswith(renewed)}
     fresh.load_state_dict(own | head)
@@ -310,21 +318,24 @@ def pretrain_on(cfg: PretrainConfig, data, t_data: float, t0: float) -> Path:
         print(f"  the {cfg.suite} demos carry no grounding labels: training on the flow loss alone")
     kinds = cfg.kind_weight > 0  # the suite's demos carry object labels (checked in PretrainConfig)
     colours = cfg.colour_weight > 0
-    if colours and "object_colours" not in data.meta:
-        raise ValueError("--colour-weight: these demos' object labels carry no colours (made before they did?)")
+    words_grounded = cfg.word_weight > 0
+    if (colours or words_grounded) and "object_colours" not in data.meta:
+        raise ValueError("--colour-weight/--word-weight: these demos' object labels carry no colours (made before they did?)")
     sizes = {k: v for k, v in (("stem_channels", cfg.stem_channels), ("token_merge", cfg.token_merge),
                                ("expert_width", cfg.expert_width)) if v is not None}
     model_cfg = TinyVLAConfig.preset(cfg.size, words=words, **data_shapes(data), **sizes,
                                      grounding_dim=data.grounding.shape[1] if grounded else 0,
                                      object_kinds=len(data.meta["object_kinds"]) if kinds else 0,
-                                     object_colours=len(data.meta["object_colours"]) if colours else 0)
+                                     object_colours=len(data.meta["object_colours"]) if colours else 0,
+                                     kind_words=tuple(data.meta["object_kinds"]) if words_grounded else (),
+                                     colour_words=tuple(data.meta["object_colours"]) if words_grounded else ())
     if cfg.init is None:
         model = TinyVLA(model_cfg)
     else:
         model = TINY.load_base(cfg.init)
-        heads_of = {f: getattr(model_cfg, f) for f in ENCODER_HEADS}
+        heads_of = {f: getattr(model_cfg, f) for f in CO_TRAINING_HEAD_FIELDS}
         if model.cfg != model_cfg and dataclasses.replace(model.cfg, **heads_of) == model_cfg:
-            model = with_encoder_heads(model, model_cfg)  # a checkpoint without a head gets a fresh one
+            model = with_fresh_heads(model, model_cfg)  # a checkpoint without a head gets a fresh one
         if model.cfg != model_cfg:
             differ = [f"{f.name}: {getattr(model.cfg, f.name)!r} there, {getattr(model_cfg, f.name)!r} here"
                       for f in dataclasses.fields(model_cfg) if getattr(model.cfg, f.name) != getattr(model_cfg, f.name)]
@@ -337,6 +348,7 @@ def pretrain_on(cfg: PretrainConfig, data, t_data: float, t0: float) -> Path:
     weights = {"grounding": cfg.grounding_weight} if grounded else {}
     weights |= {"kinds": cfg.kind_weight} if kinds else {}
     weights |= {"colours": cfg.colour_weight} if colours else {}
+    weights |= {"words": cfg.word_weight} if words_grounded else {}
     weights |= {"pointing": cfg.pointing_weight} if cfg.pointing_weight > 0 else {}
     loss = {"loss_fn": co_trained_loss(weights)} if weights else {}
     batches = DatasetBatches([data], action_repr=cfg.action_repr, horizon=model_cfg.horizon,

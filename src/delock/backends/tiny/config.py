@@ -42,6 +42,12 @@ class TinyVLAConfig:
     # Colour head beside it: which colours stand in each token's image cell, `object_colours`
     # classes (0 = no head), one code for a colour whatever kind wears it. Pre-training only.
     object_colours: int = 0
+    # Word-cell head on the prefix (GLIP's word-region alignment, in miniature): each prompt token
+    # that names a kind of `kind_words` or a colour of `colour_words` (the object labels' class
+    # names, in index order) must pick out the image cells where that kind or colour stands, so
+    # every attribute word keeps its own grounding beside the others (() and (): no head).
+    kind_words: tuple[str, ...] = ()
+    colour_words: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
         if not self.cameras:
@@ -62,6 +68,8 @@ class TinyVLAConfig:
             raise ValueError(f"object_kinds must be >= 0, got {self.object_kinds}")
         if self.object_colours < 0:
             raise ValueError(f"object_colours must be >= 0, got {self.object_colours}")
+        if (self.kind_words or self.colour_words) and not set(self.kind_words + self.colour_words) & set(self.words):
+            raise ValueError("kind_words/colour_words name no word of the vocabulary: the word-cell head would learn nothing")
         for name in ("state_dim", "action_dim", "horizon", "max_prompt_len", "mlp_ratio", "prefix_depth", "expert_depth"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")

@@ -44,7 +44,7 @@ from delock.checkpoint import (CheckpointError, atomic_write_bytes, atomic_write
 from delock.flow import flow_matching_pair, sample_flow_time
 from delock.policy import Observation, PrefixAttention, TrainBatch
 
-CO_TRAINING_HEADS = ("grounding", "kinds", "colours", "pointing")  # `TinyVLA.co_training_losses`
+CO_TRAINING_HEADS = ("grounding", "kinds", "colours", "words", "pointing")  # `TinyVLA.co_training_losses`
 VLM_LORA_PATTERN = r"prefix\.blocks\.\d+\.(attn\.(q|k|v|o)_proj|mlp\.(up|down)_proj)"
 EXPERT_LORA_PATTERN = r"expert\.blocks\.\d+\.((self_attn|cross_attn)\.(q|k|v|o)_proj|mlp\.(up|down)_proj)"
 
@@ -235,6 +235,16 @@ def _cell_targets(points: Tensor, grid: int, classes: int, column: int, what: st
     return out.view(batch, grid * grid, classes)
 
 
+def word_classes(tokenizer: PromptTokenizer, kinds: Sequence[str], colours: Sequence[str]) -> Tensor:
+    """(vocab size,) long: for each token id, the label class its word names (kind i -> i, colour j ->
+    len(kinds) + j; -1: none). A kind named by two words ("moka pot") has no one token: none."""
+    table = torch.full((tokenizer.vocab_size,), -1, dtype=torch.long)
+    for i, word in enumerate((*kinds, *colours)):
+        if word in tokenizer.index and word in tokenizer.words:
+            table[tokenizer.index[word]] = i
+    return table
+
+
 def time_periods(dim: int) -> Tensor:
     """Periods of the flow-time embedding's sinusoids, 4e-3 to 4 (as pi0): dim // 2 of them."""
     return 4e-3 * (4.0 / 4e-3) ** torch.linspace(0, 1, dim // 2)
@@ -266,6 +276,11 @@ class TinyVLA(nn.Module):
         self.prefix.norm = nn.LayerNorm(w)
         if cfg.grounding_dim:
             self.prefix.grounding_head = nn.Sequential(nn.Linear(w, w), nn.SiLU(), nn.Linear(w, cfg.grounding_dim))
+        if cfg.kind_words or cfg.colour_words:
+            self.prefix.word_cell_head = nn.Linear(w, w)  # a prompt token's query against the image tokens
+        # Not saved: which label class each token id names (kinds first, then colours; -1: none), from the config.
+        self.prefix.register_buffer("word_classes", word_classes(self.tokenizer, cfg.kind_words, cfg.colour_words),
+                                    persistent=False)
         self.expert = nn.Module()
         self.expert.action_in = nn.Linear(cfg.action_dim, ew)
         self.expert.pos = nn.Parameter(torch.randn(cfg.horizon, ew) * 0.02)
@@ -445,6 +460,16 @@ class TinyVLA(nn.Module):
             missing = [c for c in self.cfg.cameras if c not in batch.objects]
             if missing:
                 raise ValueError(f"the batch has no object labels for cameras {missing}")
+        if "words" in heads:
+            if not (self.cfg.kind_words or self.cfg.colour_words):
+                raise ValueError("this model has no word-cell head (kind_words and colour_words are empty)")
+            if batch.objects is None:
+                raise ValueError("the batch has no object labels (data generated without them?)")
+            if self.cfg.colour_words and any(o.shape[-1] < 4 for o in batch.objects.values()):
+                raise ValueError("the word-cell head's colour words need colour labels (object labels of 4 columns)")
+            missing = [c for c in self.cfg.cameras if c not in batch.objects]
+            if missing:
+                raise ValueError(f"the batch has no object labels for cameras {missing}")
         if "colours" in heads:
             if not self.cfg.object_colours:
                 raise ValueError("this model has no colour head (object_colours = 0)")
@@ -474,7 +499,44 @@ class TinyVLA(nn.Module):
             out["kinds"] = self.kind_loss(features, batch.objects)
         if "colours" in heads:
             out["colours"] = self.colour_loss(features, batch.objects)
+        if "words" in heads:
+            out["words"] = self.word_cell_loss(tokens, features.mask, batch.prompts, batch.objects)
         return out
+
+    def word_cell_logits(self, tokens: Tensor, prompts: Sequence[str]) -> Tensor:
+        """(B, prompt length, image tokens): each prompt token's word-cell query against every image
+        token of the prefix output, scaled by 1/√width."""
+        n_img = len(self.cfg.cameras) * self.cfg.grid ** 2
+        text = tokens[:, n_img + 1:]
+        if text.shape[1] != self.cfg.max_prompt_len:
+            raise ValueError(f"prefix tokens of length {tokens.shape[1]}, expected {n_img + 1 + self.cfg.max_prompt_len}")
+        query = self.prefix.word_cell_head(text)
+        return query @ tokens[:, :n_img].transpose(1, 2) / math.sqrt(self.cfg.width)
+
+    def word_cell_loss(self, tokens: Tensor, image_mask: Tensor, prompts: Sequence[str],
+                       objects: Mapping[str, Tensor]) -> Tensor:
+        """Per-sample binary cross-entropy of `word_cell_logits` against where the word's kind or
+        colour stands (`kind_targets`, `colour_targets` of the labels), mean over the image tokens
+        the policy gets and over the prompt tokens that name a label class; 0 for a prompt that
+        names none."""
+        cfg, device = self.cfg, tokens.device
+        g, cams = cfg.grid, cfg.cameras
+        maps = []  # (B, cams·g², classes), kinds then colours
+        if cfg.kind_words:
+            maps.append(torch.cat([kind_targets(objects[c].to(device, torch.float32), g, len(cfg.kind_words))
+                                   for c in cams], dim=1))
+        if cfg.colour_words:
+            maps.append(torch.cat([colour_targets(objects[c].to(device, torch.float32), g, len(cfg.colour_words))
+                                   for c in cams], dim=1))
+        maps = torch.cat(maps, dim=-1)
+        ids, text_mask = self.tokenizer(prompts)
+        classes = self.prefix.word_classes[ids.to(device)]  # (B, T), numbered as `maps`' last axis
+        named = (classes >= 0) & text_mask.to(device)
+        target = torch.gather(maps, 2, classes.clamp_min(0)[:, None, :].expand(-1, maps.shape[1], -1)).transpose(1, 2)
+        bce = F.binary_cross_entropy_with_logits(self.word_cell_logits(tokens, prompts), target, reduction="none")
+        seen = image_mask[:, None, :].to(bce.dtype)
+        per_word = (bce * seen).sum(-1) / seen.sum(-1).clamp_min(1.0)
+        return (per_word * named).sum(1) / named.sum(1).clamp_min(1)
 
     def kind_loss(self, features: ImageFeatures, objects: Mapping[str, Tensor]) -> Tensor:
         """Per-sample binary cross-entropy of the kind head on every handed-on image token against
