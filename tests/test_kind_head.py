@@ -285,7 +285,7 @@ def test_word_cell_loss_grounds_each_kind_and_colour_word_in_its_own_cells():
     # by hand: the prompt's "blue" and "cup" tokens against every image token of the prefix output
     feats = m.encode_images(batch.obs)
     tokens, _, _ = m.prefix_tokens(feats, batch.prompts, batch.obs.state)
-    logits = m.word_cell_logits(tokens, batch.prompts)[0]
+    logits = m.word_cell_logits(tokens)[0]
     n = cfg.grid ** 2
     ids = m.tokenizer(["put blue cup on plate"])[0][0]
     pos = {w: int((ids == m.tokenizer.index[w]).nonzero()) for w in ("blue", "cup")}

@@ -278,9 +278,9 @@ class TinyVLA(nn.Module):
             self.prefix.grounding_head = nn.Sequential(nn.Linear(w, w), nn.SiLU(), nn.Linear(w, cfg.grounding_dim))
         if cfg.kind_words or cfg.colour_words:
             self.prefix.word_cell_head = nn.Linear(w, w)  # a prompt token's query against the image tokens
-        # Not saved: which label class each token id names (kinds first, then colours; -1: none), from the config.
-        self.prefix.register_buffer("word_classes", word_classes(self.tokenizer, cfg.kind_words, cfg.colour_words),
-                                    persistent=False)
+            # Not saved: which label class each token id names (kinds, then colours; -1: none), from the config.
+            self.prefix.register_buffer("word_classes", word_classes(self.tokenizer, cfg.kind_words, cfg.colour_words),
+                                        persistent=False)
         self.expert = nn.Module()
         self.expert.action_in = nn.Linear(cfg.action_dim, ew)
         self.expert.pos = nn.Parameter(torch.randn(cfg.horizon, ew) * 0.02)
@@ -438,8 +438,8 @@ class TinyVLA(nn.Module):
                            heads: Sequence[str] = ()) -> dict[str, Tensor]:
         """Per-sample losses of one forward: "flow", and those of the co-training `heads` named
         ("grounding": the prefix's localisation regression; "kinds": the encoder's kind head;
-        "colours": its colour head; "pointing": the expert's first cross-attention head on the thing
-        to grasp)."""
+        "colours": its colour head; "words": the prefix's word-cell head; "pointing": the expert's
+        first cross-attention head on the thing to grasp)."""
         unknown = set(heads) - set(CO_TRAINING_HEADS)
         if unknown:
             raise ValueError(f"unknown co-training heads {sorted(unknown)}; this model has {', '.join(CO_TRAINING_HEADS)}")
@@ -503,7 +503,7 @@ class TinyVLA(nn.Module):
             out["words"] = self.word_cell_loss(tokens, features.mask, batch.prompts, batch.objects)
         return out
 
-    def word_cell_logits(self, tokens: Tensor, prompts: Sequence[str]) -> Tensor:
+    def word_cell_logits(self, tokens: Tensor) -> Tensor:
         """(B, prompt length, image tokens): each prompt token's word-cell query against every image
         token of the prefix output, scaled by 1/√width."""
         n_img = len(self.cfg.cameras) * self.cfg.grid ** 2
@@ -533,7 +533,7 @@ class TinyVLA(nn.Module):
         classes = self.prefix.word_classes[ids.to(device)]  # (B, T), numbered as `maps`' last axis
         named = (classes >= 0) & text_mask.to(device)
         target = torch.gather(maps, 2, classes.clamp_min(0)[:, None, :].expand(-1, maps.shape[1], -1)).transpose(1, 2)
-        bce = F.binary_cross_entropy_with_logits(self.word_cell_logits(tokens, prompts), target, reduction="none")
+        bce = F.binary_cross_entropy_with_logits(self.word_cell_logits(tokens), target, reduction="none")
         seen = image_mask[:, None, :].to(bce.dtype)
         per_word = (bce * seen).sum(-1) / seen.sum(-1).clamp_min(1.0)
         return (per_word * named).sum(1) / named.sum(1).clamp_min(1)
