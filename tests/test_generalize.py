@@ -448,5 +448,12 @@ def test_lookalike_crowds_hold_a_same_coloured_other_kind_beside_a_target_named_
     with pytest.raises(ValueError, match="distractor cell"):
         lookalike_crowd_scene(Cell("kind", "plain", "cup", "ball"), _seed_rng(0))
     assert broad_mix("lookalikes").lookalike_share == 1.0 and broad_mix("shapes").lookalike_share == 0.0
+    # with distractor pairs the second instruction names the look-alike itself: a contrast pair on one image
+    for s in range(20):
+        a, b = (contrast_scene(_seed_rng(s), v, only, distractor_pairs=True, lookalike_share=1.0) for v in (0, 1))
+        assert [(o.kind, o.colour, o.pos) for o in a.objects] == [(o.kind, o.colour, o.pos) for o in b.objects]
+        ga, gb = a.objects[a.goal.obj], b.objects[b.goal.obj]
+        assert ga.colour == gb.colour and ga.kind != gb.kind and a.prompt != b.prompt
+    assert broad_mix("lookalike_pairs").distractor_pairs and broad_mix("lookalike_pairs").lookalike_share == 1.0
     with pytest.raises(ValueError, match="lookalike_share"):
         BroadMix(lookalike_share=1.2)

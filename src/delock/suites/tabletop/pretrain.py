@@ -136,6 +136,14 @@ BROAD_MIXES: Mapping[str, BroadMix] = MappingProxyType({
     "lookalikes": BroadMix(bare_share=0.6, place_max_objects=5, lookalike_share=1.0, contrast_weights={
         "colour": 0.2, "kind": 0.4, "side": 0.08, "height": 0.02, "order": 0.05, "label": 0.15, "distractors": 0.1,
     }),
+    # lookalikes with real distractor pairs: the second instruction of each crowd names its first
+    # distractor, the same-coloured other kind ("put red cup" beside "put red ball" on one image):
+    # lookalikes and named_kinds put colour-and-kind names beside a same-coloured other kind in the
+    # same share of contrast scenes (6%), but only named_kinds' are contrast pairs, and only
+    # named_kinds moved the crowd (v7zv, v7zo; docs/model_card.md "Screening stage-2 changes")
+    "lookalike_pairs": BroadMix(bare_share=0.6, place_max_objects=5, lookalike_share=1.0, distractor_pairs=True,
+                                contrast_weights={"colour": 0.2, "kind": 0.4, "side": 0.08, "height": 0.02, "order": 0.05,
+                                                  "label": 0.15, "distractors": 0.1}),
     # a stage-1 mix: colour keeps most of its uniform share (v7f, shapes from scratch, lost 40 colour
     # cells) while colourable kinds are named bare beside same-colour look-alikes from the start
     "colour_kinds": BroadMix(bare_share=0.6, place_max_objects=5, contrast_weights={
