@@ -132,7 +132,7 @@ BROAD_MIXES: Mapping[str, BroadMix] = MappingProxyType({
     # target named by colour and kind, as in every crowd): over nine runs of v7zl's recipe the
     # four-distractor cell stayed at 80-84%, held there by such scenes (8-13 of 39 trials), while
     # naming colour with kind in the two-object kind scenes (named_kinds, conjunctions) cost the
-    # held-out compositions; this names them so only inside crowds
+    # held-out compositions; this names them so only inside crowds. v7zv: the crowd unmoved
     "lookalikes": BroadMix(bare_share=0.6, place_max_objects=5, lookalike_share=1.0, contrast_weights={
         "colour": 0.2, "kind": 0.4, "side": 0.08, "height": 0.02, "order": 0.05, "label": 0.15, "distractors": 0.1,
     }),
@@ -140,7 +140,8 @@ BROAD_MIXES: Mapping[str, BroadMix] = MappingProxyType({
     # distractor, the same-coloured other kind ("put red cup" beside "put red ball" on one image):
     # lookalikes and named_kinds put colour-and-kind names beside a same-coloured other kind in the
     # same share of contrast scenes (6%), but only named_kinds' are contrast pairs, and only
-    # named_kinds moved the crowd (v7zv, v7zo; docs/model_card.md "Screening stage-2 changes")
+    # named_kinds moved the crowd (v7zv, v7zo; docs/model_card.md "Screening stage-2 changes");
+    # v7zw: the crowd fixed (24 of 39), the held-out compositions lost (1,822 of 2,200)
     "lookalike_pairs": BroadMix(bare_share=0.6, place_max_objects=5, lookalike_share=1.0, distractor_pairs=True,
                                 contrast_weights={"colour": 0.2, "kind": 0.4, "side": 0.08, "height": 0.02, "order": 0.05,
                                                   "label": 0.15, "distractors": 0.1}),
