@@ -240,15 +240,21 @@ def lookalike_crowd_scene(cell: Cell, rng: np.random.Generator) -> Scene:
     kind = COLOURABLE[int(rng.integers(len(COLOURABLE)))]
     colour = str(COLOURS[int(rng.integers(len(COLOURS)))])
     others = [k for k in COLOURABLE if k != kind]
-    chosen: list[tuple[str, str | None]] = [(kind, colour), (others[int(rng.integers(len(others)))], colour)]
-    while len(chosen) < int(cell.other) + 1:
-        k = tuple(KINDS)[int(rng.integers(len(KINDS)))]
-        pick = (k, _colour_of(k, rng))
+    return _crowd(rng, ee, lay, fixture, [(kind, colour), (others[int(rng.integers(len(others)))], colour)],
+                  int(cell.other) + 1)
+
+
+def _crowd(rng, ee, lay: Layout, fixture: Fixture, chosen: list[tuple[str, str | None]], size: int) -> Scene:
+    """A distractor scene: `chosen` (kind, colour) pairs filled up to `size` distinct ones drawn
+    from the vocabulary, placed anywhere; the first is the target, named by colour and kind."""
+    while len(chosen) < size:
+        kind = tuple(KINDS)[int(rng.integers(len(KINDS)))]
+        pick = (kind, _colour_of(kind, rng))
         if pick not in chosen:
             chosen.append(pick)
     objects = tuple(Obj(k, c, lay.sample(KINDS[k].radius, ANYWHERE), "target" if i == 0 else "distractor")
                     for i, (k, c) in enumerate(chosen))
-    return Scene(objects, (fixture,), (), (), ee, grammar.place(describe(kind, colour), fixture.kind),
+    return Scene(objects, (fixture,), (), (), ee, grammar.place(describe(*chosen[0]), fixture.kind),
                  Goal("place", 0, 0), BOTH, "generalize/distractors")
 
 
@@ -402,15 +408,5 @@ def cell_scene(cell: Cell, rng: np.random.Generator) -> Scene:
     if attr == "distractors":
         ee = _start(rng)
         lay = Layout(rng, [(ee, 0.05)])
-        fixture = _fixture(rng, lay)
-        chosen: list[tuple[str, str | None]] = []
-        while len(chosen) < int(b) + 1:
-            kind = tuple(KINDS)[int(rng.integers(len(KINDS)))]
-            pick = (kind, _colour_of(kind, rng))
-            if pick not in chosen:
-                chosen.append(pick)
-        objects = tuple(Obj(k, c, lay.sample(KINDS[k].radius, ANYWHERE), "target" if i == 0 else "distractor")
-                        for i, (k, c) in enumerate(chosen))
-        return Scene(objects, (fixture,), (), (), ee, grammar.place(describe(*chosen[0]), fixture.kind),
-                     Goal("place", 0, 0), BOTH, "generalize/distractors")
+        return _crowd(rng, ee, lay, _fixture(rng, lay), [], int(b) + 1)
     raise ValueError(f"unknown attribute {attr!r}")
