@@ -78,7 +78,7 @@ def main() -> None:
     policy, suite = checkpoint_policy(Path(args.checkpoint) if args.checkpoint else None, cfg)
     results = {r.cell.name: r for r in evaluate_cells(policy, chosen, args.trials, suite, cfg, split=args.split)}
 
-    crowd_ok = crowd_n = head_ok = 0
+    crowd_ok = crowd_n = head_ok = plain_head_ok = plain_n = 0
     model = TinyVLA.from_pretrained(args.checkpoint or GENERALIST).eval()
     grounded = model.cfg.grounding_dim > 0
     for c in groups["distractors"]:
@@ -87,9 +87,12 @@ def main() -> None:
         look = [lookalike_in_crowd(s) for s in scenes]
         crowd_ok += sum(o for o, m in zip(ok, look) if m)
         crowd_n += sum(look)
-        if grounded and any(look):
+        if grounded:
             with torch.no_grad():
-                head_ok += int(nearer_target(model, [s for s, m in zip(scenes, look) if m], suite).sum())
+                near = nearer_target(model, scenes, suite)
+            head_ok += int(near[np.asarray(look)].sum())
+            plain_head_ok += int(near[~np.asarray(look)].sum())
+            plain_n += len(look) - sum(look)
     print(f"checkpoint {args.checkpoint or 'shipped'}, {args.trials} {args.split} trials per cell, the suite's sampler\n")
     print("| group | cells | at ≥ 85% | successes |")
     print("|---|---|---|---|")
@@ -101,12 +104,14 @@ def main() -> None:
     print(f"| crowd, a same-coloured other kind beside the target | – | – | {crowd_ok} / {crowd_n} |")
     if grounded:
         print(f"| the same crowds: grounding head nearer the target (first frame) | – | – | {head_ok} / {crowd_n} |")
+        print(f"| crowds without one: grounding head nearer the target | – | – | {plain_head_ok} / {plain_n} |")
     print("\n" + ", ".join(f"{n} {r.successes}" for n, r in results.items()))
     if args.out:
         atomic_write_json(args.out, {"checkpoint": args.checkpoint, "split": args.split, "trials": args.trials,
                                      "groups": {k: [c.name for c in v] for k, v in groups.items()},
                                      "crowd_lookalike": [crowd_ok, crowd_n],
                                      "crowd_lookalike_head": [head_ok, crowd_n] if grounded else None,
+                                     "crowd_plain_head": [plain_head_ok, plain_n] if grounded else None,
                                      "successes": {n: r.successes for n, r in results.items()}})
 
 
