@@ -117,6 +117,10 @@ class PretrainConfig:
     # the action expert's width (None: the size's own, 64 at base; a multiple of the heads); the
     # expert is the part that turns the prefix's "where" into waypoints, and a cheap one to widen
     expert_width: int | None = None
+    # the prefix's block count (None: the size's own, 2 at base). With --init from a shallower prefix
+    # the new blocks are appended as identities (zero output projections), so training starts from
+    # exactly the checkpoint's function: a deeper prefix without a new stage 1
+    prefix_depth: int | None = None
     # data parallel over this many local processes (each `threads` torch threads, its share of
     # every batch; torch's elastic launcher, as torchrun): 2 uses both cores of a 2-core machine
     processes: int = 1
@@ -178,6 +182,8 @@ class PretrainConfig:
             raise ValueError(f"token_merge must be >= 1, got {self.token_merge}")
         if self.expert_width is not None and self.expert_width < 1:
             raise ValueError(f"expert_width must be >= 1, got {self.expert_width}")
+        if self.prefix_depth is not None and self.prefix_depth < 1:
+            raise ValueError(f"prefix_depth must be >= 1, got {self.prefix_depth}")
 
 
 def launch(cfg: PretrainConfig) -> Path:
@@ -268,6 +274,23 @@ def with_fresh_heads(model: TinyVLA, cfg: TinyVLAConfig) -> TinyVLA:
     return fresh
 
 
+def with_deeper_prefix(model: TinyVLA, depth: int) -> TinyVLA:
+    """`model` with its prefix grown to `depth` blocks: the new ones appended after the old, each an
+    identity at first (its attention's and MLP's output projections zero, so both residual branches
+    add nothing) while its other weights start as a fresh block's; the model computes exactly what
+    `model` did until training moves them."""
+    if depth < model.cfg.prefix_depth:
+        raise ValueError(f"with_deeper_prefix: cannot shrink a prefix of {model.cfg.prefix_depth} blocks to {depth}")
+    grown = TinyVLA(dataclasses.replace(model.cfg, prefix_depth=depth))
+    state = grown.state_dict() | model.state_dict()
+    for i in range(model.cfg.prefix_depth, depth):
+        for proj in ("attn.o_proj", "mlp.down_proj"):
+            for p in ("weight", "bias"):
+                state[f"prefix.blocks.{i}.{proj}.{p}"] = torch.zeros_like(state[f"prefix.blocks.{i}.{proj}.{p}"])
+    grown.load_state_dict(state)
+    return grown.train(model.training)
+
+
 
 def machine() -> str:
     cpu = platform.processor() or platform.machine()
@@ -322,7 +345,7 @@ def pretrain_on(cfg: PretrainConfig, data, t_data: float, t0: float) -> Path:
     if (colours or words_grounded) and "object_colours" not in data.meta:
         raise ValueError("--colour-weight/--word-weight: these demos' object labels carry no colours (made before they did?)")
     sizes = {k: v for k, v in (("stem_channels", cfg.stem_channels), ("token_merge", cfg.token_merge),
-                               ("expert_width", cfg.expert_width)) if v is not None}
+                               ("expert_width", cfg.expert_width), ("prefix_depth", cfg.prefix_depth)) if v is not None}
     model_cfg = TinyVLAConfig.preset(cfg.size, words=words, **data_shapes(data), **sizes,
                                      grounding_dim=data.grounding.shape[1] if grounded else 0,
                                      object_kinds=len(data.meta["object_kinds"]) if kinds else 0,
@@ -333,6 +356,8 @@ def pretrain_on(cfg: PretrainConfig, data, t_data: float, t0: float) -> Path:
         model = TinyVLA(model_cfg)
     else:
         model = TINY.load_base(cfg.init)
+        if model.cfg.prefix_depth < model_cfg.prefix_depth:
+            model = with_deeper_prefix(model, model_cfg.prefix_depth)
         heads_of = {f: getattr(model_cfg, f) for f in CO_TRAINING_HEAD_FIELDS}
         if model.cfg != model_cfg and dataclasses.replace(model.cfg, **heads_of) == model_cfg:
             model = with_fresh_heads(model, model_cfg)  # a checkpoint without a head gets a fresh one
@@ -340,7 +365,7 @@ def pretrain_on(cfg: PretrainConfig, data, t_data: float, t0: float) -> Path:
             differ = [f"{f.name}: {getattr(model.cfg, f.name)!r} there, {getattr(model_cfg, f.name)!r} here"
                       for f in dataclasses.fields(model_cfg) if getattr(model.cfg, f.name) != getattr(model_cfg, f.name)]
             raise ValueError(f"--init {cfg.init}: its model config differs from the one these data, --size and "
-                             f"--stem-channels/--token-merge/--expert-width give, so it cannot be continued on them ({'; '.join(differ)})")
+                             f"--stem-channels/--token-merge/--expert-width/--prefix-depth give, so it cannot be continued on them ({'; '.join(differ)})")
     train_cfg = TrainConfig(steps=cfg.steps, batch_size=cfg.batch_size, lr=cfg.lr, warmup_steps=cfg.warmup_steps,
                             seed=cfg.seed, log_every=50, checkpoint_every=1000, schedule="cosine",
                             ema_decay=cfg.ema_decay)
