@@ -10,7 +10,7 @@ of each (Wortsman et al. 2022, "Model soups"); this writes that mean as a checkp
 
 The checkpoints must have the same config (words, sizes, heads) and the same tensors; the weights
 must be >= 0 and sum to 1. metadata.json is the first checkpoint's, with the soup recorded.
-Used by docs/model_card.md, "A deeper prefix, and weight averages" (docs/results/soup-v7zr-v7zw/).
+Used by docs/model_card.md, "A deeper prefix, weight averages and a word gate" (docs/results/soup-v7zr-v7zw/).
 """
 
 from __future__ import annotations

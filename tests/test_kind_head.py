@@ -2,6 +2,7 @@
 heads' losses, the labels through the dataset format, `delock pretrain --kind-weight` and
 `--colour-weight`."""
 
+import dataclasses
 import json
 
 import numpy as np
@@ -323,3 +324,68 @@ def test_pretrain_word_weight_adds_the_word_cell_head_from_the_demos_label_class
     assert rows and all(r["words_loss"] > 0 for r in rows)
     with pytest.raises(ValueError, match="word_weight"):
         PretrainConfig(word_weight=-1.0)
+
+
+def test_word_gate_marks_each_image_token_with_its_noun_phrases_product_of_word_matches():
+    from delock.backends.tiny.model import WordGate
+
+    gate = WordGate(4)
+    torch.nn.init.normal_(gate.phrase_embed)
+    # "put red ball on blue plate": classes red 5, ball 2, blue 6; "plate" and the rest name none
+    classes = torch.tensor([[-1, 5, 2, -1, 6, -1, -1]])
+    mask = torch.tensor([[True] * 6 + [False]])
+    logits = torch.randn(1, 7, 3)
+    out = gate.marks(logits, classes, mask)
+    s = torch.sigmoid(logits[0])
+    manual = (s[1] * s[2])[:, None] * gate.phrase_embed[0] + s[4][:, None] * gate.phrase_embed[1]
+    torch.testing.assert_close(out[0], manual)
+    # a prompt that names no kind and no colour marks nothing; a masked token is no phrase
+    assert gate.marks(logits, torch.full((1, 7), -1), mask).abs().sum() == 0
+    torch.testing.assert_close(gate.marks(logits, torch.tensor([[-1, 5, 2, -1, -1, -1, 6]]), mask)[0],
+                               (s[1] * s[2])[:, None] * gate.phrase_embed[0])
+
+
+def test_word_gate_starts_as_no_gate_and_its_word_loss_trains_out_of_context_word_matches():
+    from delock.pretrain import with_fresh_heads
+
+    torch.manual_seed(0)
+    words = ("put", "red", "blue", "mug", "cup", "on", "plate")
+    cfg = TinyVLAConfig.preset("debug", words=words, kind_words=("mug", "cup", "block"), colour_words=("red", "blue"))
+    plain = TinyVLA(cfg)
+    gated = with_fresh_heads(plain, dataclasses.replace(cfg, word_gate=True))
+    assert hasattr(gated.prefix, "word_gate") and not hasattr(gated.prefix, "word_cell_head")
+    batch = _coloured_batch(cfg)
+    batch = TrainBatch(batch.obs, ("put blue cup on plate", "put plate"), batch.actions, objects=batch.objects)
+    torch.testing.assert_close(plain(batch, torch.Generator().manual_seed(0)), gated(batch, torch.Generator().manual_seed(0)))
+    out = gated(batch, torch.Generator().manual_seed(0), heads=("words",))
+    feats = gated.encode_images(batch.obs)
+    logits = gated.gate_logits(feats.tokens, gated.tokenizer(batch.prompts)[0])
+    torch.testing.assert_close(out["words"], gated.word_cell_loss(logits, feats.mask, batch.prompts, batch.objects))
+    # out of context: a word's match does not depend on the words around it
+    other = gated.gate_logits(feats.tokens, gated.tokenizer(["put blue mug on plate"] * 2)[0])
+    torch.testing.assert_close(logits[0, 1], other[0, 1])  # "blue" in both
+    out["words"][0].backward()
+    assert gated.prefix.word_gate.query.weight.grad.abs().sum() > 0 and gated.vision.stem[0].weight.grad.abs().sum() > 0
+    assert gated.prefix.blocks[0].attn.q_proj.weight.grad is None  # the word loss reads no prefix block
+    # once its vectors leave zero the gate changes what the prefix sees
+    with torch.no_grad():  # (not a constant vector: every LayerNorm would take it out again)
+        gated.prefix.word_gate.phrase_embed.normal_()
+    assert not torch.allclose(plain(batch, torch.Generator().manual_seed(0)), gated(batch, torch.Generator().manual_seed(0)))
+    with pytest.raises(ValueError, match="word_gate"):
+        TinyVLAConfig.preset("debug", words=words, word_gate=True)
+
+
+def test_pretrain_word_gate_needs_the_word_loss_and_adds_a_fresh_gate_to_a_checkpoint(tmp_path):
+    from delock.cli import main
+    from delock.pretrain import PretrainConfig
+
+    with pytest.raises(ValueError, match="word_gate"):
+        PretrainConfig(word_gate=True)
+    common = ["pretrain", "--episodes", "4", "--batch-size", "4", "--warmup-steps", "1", "--size", "debug"]
+    main([*common, "--steps", "2", "--out", str(tmp_path / "plain")])
+    main([*common, "--steps", "2", "--word-weight", "1", "--word-gate", "--init", str(tmp_path / "plain" / "model"),
+          "--out", str(tmp_path / "g")])
+    model = TinyVLA.from_pretrained(tmp_path / "g" / "model")
+    assert model.cfg.word_gate and model.cfg.kind_words and hasattr(model.prefix, "word_gate")
+    rows = [json.loads(line) for line in (tmp_path / "g" / "metrics.jsonl").read_text().splitlines()]
+    assert rows and all(r["words_loss"] > 0 for r in rows)

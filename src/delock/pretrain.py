@@ -85,6 +85,10 @@ class PretrainConfig:
     # changes by fine-tuning"): each prompt word that names a kind or a colour must pick out the
     # image cells where it stands (`TinyVLA.word_cell_loss`)
     word_weight: float = 0.0
+    # with --word-weight: the word gate instead of the word-cell head (`TinyVLAConfig.word_gate`):
+    # the word-cell loss then trains each word's out-of-context match, whose per-phrase product
+    # marks the image tokens before the prefix
+    word_gate: bool = False
     # the action expert's pointing loss weight where the demos say where the thing to grasp is in
     # each image (0: none; model card "A contrast focus, and a pointing loss"): its first
     # cross-attention head must attend there
@@ -138,6 +142,8 @@ class PretrainConfig:
             raise ValueError(f"colour_weight must be >= 0, got {self.colour_weight}")
         if self.word_weight < 0:
             raise ValueError(f"word_weight must be >= 0, got {self.word_weight}")
+        if self.word_gate and not self.word_weight > 0:
+            raise ValueError("word_gate needs --word-weight > 0: the word-cell loss is what teaches each word its cells")
         if self.pointing_weight < 0:
             raise ValueError(f"pointing_weight must be >= 0, got {self.pointing_weight}")
         if not 0.0 <= self.first_frame_share <= 1.0:
@@ -257,7 +263,8 @@ def grounded_flow_loss(weight: float):
 
 # The co-training heads a continued run may add or drop: config field -> parameter prefix.
 CO_TRAINING_HEAD_FIELDS = {"object_kinds": "vision.kind_head.", "object_colours": "vision.colour_head.",
-                           "kind_words": "prefix.word_cell_head.", "colour_words": "prefix.word_cell_head."}
+                           "kind_words": "prefix.word_cell_head.", "colour_words": "prefix.word_cell_head.",
+                           "word_gate": "prefix.word_gate."}
 
 
 def with_fresh_heads(model: TinyVLA, cfg: TinyVLAConfig) -> TinyVLA:
@@ -268,7 +275,11 @@ def with_fresh_heads(model: TinyVLA, cfg: TinyVLAConfig) -> TinyVLA:
         raise ValueError(f"with_fresh_heads: the configs differ in more than {', '.join(CO_TRAINING_HEAD_FIELDS)}")
     fresh = TinyVLA(cfg)
     renewed = tuple(p for f, p in CO_TRAINING_HEAD_FIELDS.items() if getattr(model.cfg, f) != getattr(cfg, f))
-    own = {k: v for k, v in model.state_dict().items() if not k.startswith(renewed)}
+    heads = tuple(CO_TRAINING_HEAD_FIELDS.values())
+    kept = fresh.state_dict()
+    # a head the new config has no place for (the word-cell head once the word gate replaces it) is dropped
+    own = {k: v for k, v in model.state_dict().items()
+           if not k.startswith(renewed) and (k in kept or not k.startswith(heads))}
     head = {k: v for k, v in fresh.state_dict().items() if k.startswith(renewed)}
     fresh.load_state_dict(own | head)
     return fresh
@@ -351,7 +362,8 @@ def pretrain_on(cfg: PretrainConfig, data, t_data: float, t0: float) -> Path:
                                      object_kinds=len(data.meta["object_kinds"]) if kinds else 0,
                                      object_colours=len(data.meta["object_colours"]) if colours else 0,
                                      kind_words=tuple(data.meta["object_kinds"]) if words_grounded else (),
-                                     colour_words=tuple(data.meta["object_colours"]) if words_grounded else ())
+                                     colour_words=tuple(data.meta["object_colours"]) if words_grounded else (),
+                                     word_gate=cfg.word_gate)
     if cfg.init is None:
         model = TinyVLA(model_cfg)
     else:

@@ -48,6 +48,13 @@ class TinyVLAConfig:
     # every attribute word keeps its own grounding beside the others (() and (): no head).
     kind_words: tuple[str, ...] = ()
     colour_words: tuple[str, ...] = ()
+    # Word gate (instead of the word-cell head): each kind or colour word's own embedding, out of
+    # context, is matched against the encoder's image tokens (a linear read-out, as the kind and
+    # colour heads); the matches of a noun phrase's words (a run of such words: "red ball") are
+    # multiplied, and each image token gets its phrase's product times a learned vector (zero at
+    # first) before the prefix. "red ball" then marks the cells that are red and a ball however
+    # rarely the two were seen together; trained by the word-cell loss and the flow loss.
+    word_gate: bool = False
 
     def __post_init__(self) -> None:
         if not self.cameras:
@@ -70,6 +77,8 @@ class TinyVLAConfig:
             raise ValueError(f"object_colours must be >= 0, got {self.object_colours}")
         if (self.kind_words or self.colour_words) and not set(self.kind_words + self.colour_words) & set(self.words):
             raise ValueError("kind_words/colour_words name no word of the vocabulary: the word-cell head would learn nothing")
+        if self.word_gate and not (self.kind_words or self.colour_words):
+            raise ValueError("word_gate needs kind_words/colour_words: the words it matches against the image")
         for name in ("state_dim", "action_dim", "horizon", "max_prompt_len", "mlp_ratio", "prefix_depth", "expert_depth"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")

@@ -117,6 +117,35 @@ class Block(nn.Module):
         return x + self.mlp(self.norm2(x))
 
 
+class WordGate(nn.Module):
+    """`TinyVLAConfig.word_gate`: a query for each word's own embedding, and the vectors a matched
+    image token gets for the prompt's first noun phrase and for its second (zero at first, so a
+    model with a fresh gate computes what it did without one)."""
+
+    PHRASES = 2  # the thing acted on, and where it goes ("put red ball on blue plate")
+
+    def __init__(self, dim: int):
+        super().__init__()
+        self.query = nn.Linear(dim, dim)
+        self.phrase_embed = nn.Parameter(torch.zeros(self.PHRASES, dim))
+
+    def marks(self, logits: Tensor, classes: Tensor, text_mask: Tensor) -> Tensor:
+        """(B, image tokens, dim) to add to the image tokens: for each of the first `PHRASES` noun
+        phrases (runs of prompt tokens whose class is >= 0), the product over its words of
+        σ(logit), times that phrase's vector. logits: (B, T, N); classes: (B, T) label class per
+        token (-1: none); text_mask: (B, T)."""
+        named = (classes >= 0) & text_mask.to(classes.device)
+        start = named & ~torch.cat([torch.zeros_like(named[:, :1]), named[:, :-1]], dim=1)
+        phrase = torch.where(named, start.long().cumsum(1) - 1, -1)  # (B, T): 0, 1, … per run; -1 outside
+        log_p = F.logsigmoid(logits)
+        out = 0
+        for k in range(self.PHRASES):
+            member = (phrase == k).to(logits.dtype)  # (B, T)
+            prob = torch.exp((log_p * member[:, :, None]).sum(1)) * (member.sum(1, keepdim=True) > 0)  # (B, N)
+            out = out + prob[:, :, None] * self.phrase_embed[k]
+        return out
+
+
 class ExpertBlock(nn.Module):
     """Action-expert block: adaptive-norm self-attention, cross-attention to the prefix, MLP."""
 
@@ -276,8 +305,11 @@ class TinyVLA(nn.Module):
         self.prefix.norm = nn.LayerNorm(w)
         if cfg.grounding_dim:
             self.prefix.grounding_head = nn.Sequential(nn.Linear(w, w), nn.SiLU(), nn.Linear(w, cfg.grounding_dim))
-        if cfg.kind_words or cfg.colour_words:
+        if cfg.word_gate:
+            self.prefix.word_gate = WordGate(w)
+        elif cfg.kind_words or cfg.colour_words:
             self.prefix.word_cell_head = nn.Linear(w, w)  # a prompt token's query against the image tokens
+        if cfg.kind_words or cfg.colour_words:
             # Not saved: which label class each token id names (kinds, then colours; -1: none), from the config.
             self.prefix.register_buffer("word_classes", word_classes(self.tokenizer, cfg.kind_words, cfg.colour_words),
                                         persistent=False)
@@ -343,6 +375,9 @@ class TinyVLA(nn.Module):
         ids, text_mask = ids.to(device), text_mask.to(device)
         n_cam = len(self.cfg.cameras)
         img = features.tokens.view(batch, n_cam, -1, self.cfg.width) + self.prefix.camera_embed[None, :, None, :]
+        if self.cfg.word_gate:
+            mark = self.prefix.word_gate.marks(self.gate_logits(features.tokens, ids), self.prefix.word_classes[ids], text_mask)
+            img = img + mark.view(batch, n_cam, -1, self.cfg.width)
         text = self.prefix.token_embed(ids) + self.prefix.text_pos
         state_tok = self.prefix.state_proj(state.to(device, torch.float32))[:, None, :]
         x = torch.cat([img.reshape(batch, -1, self.cfg.width), state_tok, text], dim=1)
@@ -500,8 +535,18 @@ class TinyVLA(nn.Module):
         if "colours" in heads:
             out["colours"] = self.colour_loss(features, batch.objects)
         if "words" in heads:
-            out["words"] = self.word_cell_loss(tokens, features.mask, batch.prompts, batch.objects)
+            if self.cfg.word_gate:
+                logits = self.gate_logits(features.tokens, self.tokenizer(batch.prompts)[0])
+            else:
+                logits = self.word_cell_logits(tokens)
+            out["words"] = self.word_cell_loss(logits, features.mask, batch.prompts, batch.objects)
         return out
+
+    def gate_logits(self, image_tokens: Tensor, ids: Tensor) -> Tensor:
+        """(B, prompt length, image tokens): each prompt token's own embedding (no context), through
+        the word gate's query, against the encoder's image tokens, scaled by 1/√width."""
+        query = self.prefix.word_gate.query(self.prefix.token_embed(ids.to(image_tokens.device)))
+        return query @ image_tokens.transpose(1, 2) / math.sqrt(self.cfg.width)
 
     def word_cell_logits(self, tokens: Tensor) -> Tensor:
         """(B, prompt length, image tokens): each prompt token's word-cell query against every image
@@ -513,13 +558,14 @@ class TinyVLA(nn.Module):
         query = self.prefix.word_cell_head(text)
         return query @ tokens[:, :n_img].transpose(1, 2) / math.sqrt(self.cfg.width)
 
-    def word_cell_loss(self, tokens: Tensor, image_mask: Tensor, prompts: Sequence[str],
+    def word_cell_loss(self, logits: Tensor, image_mask: Tensor, prompts: Sequence[str],
                        objects: Mapping[str, Tensor]) -> Tensor:
-        """Per-sample binary cross-entropy of `word_cell_logits` against where the word's kind or
+        """Per-sample binary cross-entropy of word-cell `logits` (`word_cell_logits`, or with the word
+        gate `gate_logits`; (B, prompt length, image tokens)) against where the word's kind or
         colour stands (`kind_targets`, `colour_targets` of the labels), mean over the image tokens
         the policy gets and over the prompt tokens that name a label class; 0 for a prompt that
         names none."""
-        cfg, device = self.cfg, tokens.device
+        cfg, device = self.cfg, logits.device
         g, cams = cfg.grid, cfg.cameras
         maps = []  # (B, cams·g², classes), kinds then colours
         if cfg.kind_words:
@@ -533,7 +579,7 @@ class TinyVLA(nn.Module):
         classes = self.prefix.word_classes[ids.to(device)]  # (B, T), numbered as `maps`' last axis
         named = (classes >= 0) & text_mask.to(device)
         target = torch.gather(maps, 2, classes.clamp_min(0)[:, None, :].expand(-1, maps.shape[1], -1)).transpose(1, 2)
-        bce = F.binary_cross_entropy_with_logits(self.word_cell_logits(tokens), target, reduction="none")
+        bce = F.binary_cross_entropy_with_logits(logits, target, reduction="none")
         seen = image_mask[:, None, :].to(bce.dtype)
         per_word = (bce * seen).sum(-1) / seen.sum(-1).clamp_min(1.0)
         return (per_word * named).sum(1) / named.sum(1).clamp_min(1)
