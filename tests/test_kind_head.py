@@ -389,3 +389,39 @@ def test_pretrain_word_gate_needs_the_word_loss_and_adds_a_fresh_gate_to_a_check
     assert model.cfg.word_gate and model.cfg.kind_words and hasattr(model.prefix, "word_gate")
     rows = [json.loads(line) for line in (tmp_path / "g" / "metrics.jsonl").read_text().splitlines()]
     assert rows and all(r["words_loss"] > 0 for r in rows)
+
+
+def test_gray_kind_loss_is_the_kind_loss_on_luminance_copies_that_carry_no_hue():
+    from delock.backends.tiny.model import grayscale
+    from delock.pretrain import PretrainConfig
+
+    torch.manual_seed(0)
+    cfg = TinyVLAConfig.preset("debug", words=WORDS, object_kinds=3)
+    m = TinyVLA(cfg)
+    batch = _labelled_batch(cfg, {"third_person": [(0.1, 0.1, 1)], "wrist": [(0.8, 0.8, 2)]})
+    gray = grayscale(batch.obs)
+    px = batch.obs.images["wrist"][0, 0, 0].float()
+    assert gray.images["wrist"].dtype == torch.uint8 and gray.images["wrist"].shape == batch.obs.images["wrist"].shape
+    assert (gray.images["wrist"][..., 0] == gray.images["wrist"][..., 2]).all()  # no hue left
+    assert int(gray.images["wrist"][0, 0, 0, 0]) == round(float(px @ torch.tensor([0.299, 0.587, 0.114])))
+    # a pure red and a pure green of the same luminance are one gray
+    same = torch.tensor([[[[255, 0, 0]], [[0, 130, 0]]]], dtype=torch.uint8)
+    g = grayscale(Observation({"c": same}, torch.zeros(1, 3))).images["c"]
+    assert abs(int(g[0, 0, 0, 0]) - int(g[0, 1, 0, 0])) <= 1
+    out = m(batch, torch.Generator().manual_seed(0), heads=("kinds", "gray_kinds"))
+    torch.testing.assert_close(out["gray_kinds"], m.kind_loss(m.encode_images(gray), batch.objects))
+    assert not torch.allclose(out["gray_kinds"], out["kinds"])
+    with pytest.raises(ValueError, match="gray_kind_weight"):
+        PretrainConfig(gray_kind_weight=1.0)  # needs the kind head
+    with pytest.raises(ValueError, match="gray_kind_weight"):
+        PretrainConfig(kind_weight=1.0, gray_kind_weight=-1.0)
+
+
+def test_pretrain_gray_kind_weight_logs_its_loss(tmp_path):
+    from delock.cli import main
+
+    main(["pretrain", "--episodes", "4", "--batch-size", "4", "--warmup-steps", "1", "--size", "debug", "--steps", "2",
+          "--kind-weight", "1", "--gray-kind-weight", "2", "--out", str(tmp_path / "g")])
+    rows = [json.loads(line) for line in (tmp_path / "g" / "metrics.jsonl").read_text().splitlines()]
+    assert rows and all(r["gray_kinds_loss"] > 0 for r in rows)
+    assert json.loads((tmp_path / "g" / "model" / "metadata.json").read_text())["pretrain"]["gray_kind_weight"] == 2.0

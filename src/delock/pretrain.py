@@ -77,6 +77,11 @@ class PretrainConfig:
     # the encoder's kind loss weight where the demos label objects (0: none, no kind head; model card
     # "What the encoder hands on"): each image token must say which kinds stand in its cell
     kind_weight: float = 0.0
+    # with the kind head: its loss again on luminance-only copies of the images (0: none; model card
+    # "A deeper prefix, weight averages and a word gate"): the encoder saw every kind in a few
+    # colours only and calls a held-out green ball no ball at all; without hue it must tell kinds
+    # by shape, and no held-out kind × colour composition is shown
+    gray_kind_weight: float = 0.0
     # the encoder's colour loss weight, likewise (0: none, no colour head; model card "Screening
     # stage-2 changes by fine-tuning"): each image token must say which colours stand in its cell,
     # one linear read-out for a colour on every kind
@@ -138,6 +143,10 @@ class PretrainConfig:
             raise ValueError(f"grounding_weight must be >= 0, got {self.grounding_weight}")
         if self.kind_weight < 0:
             raise ValueError(f"kind_weight must be >= 0, got {self.kind_weight}")
+        if self.gray_kind_weight < 0:
+            raise ValueError(f"gray_kind_weight must be >= 0, got {self.gray_kind_weight}")
+        if self.gray_kind_weight > 0 and not self.kind_weight > 0:
+            raise ValueError("gray_kind_weight needs --kind-weight > 0: it trains the kind head on gray copies")
         if self.colour_weight < 0:
             raise ValueError(f"colour_weight must be >= 0, got {self.colour_weight}")
         if self.word_weight < 0:
@@ -384,6 +393,7 @@ def pretrain_on(cfg: PretrainConfig, data, t_data: float, t0: float) -> Path:
     out = Path(cfg.out)
     weights = {"grounding": cfg.grounding_weight} if grounded else {}
     weights |= {"kinds": cfg.kind_weight} if kinds else {}
+    weights |= {"gray_kinds": cfg.gray_kind_weight} if cfg.gray_kind_weight > 0 else {}
     weights |= {"colours": cfg.colour_weight} if colours else {}
     weights |= {"words": cfg.word_weight} if words_grounded else {}
     weights |= {"pointing": cfg.pointing_weight} if cfg.pointing_weight > 0 else {}

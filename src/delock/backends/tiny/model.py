@@ -44,7 +44,7 @@ from delock.checkpoint import (CheckpointError, atomic_write_bytes, atomic_write
 from delock.flow import flow_matching_pair, sample_flow_time
 from delock.policy import Observation, PrefixAttention, TrainBatch
 
-CO_TRAINING_HEADS = ("grounding", "kinds", "colours", "words", "pointing")  # `TinyVLA.co_training_losses`
+CO_TRAINING_HEADS = ("grounding", "kinds", "gray_kinds", "colours", "words", "pointing")  # `TinyVLA.co_training_losses`
 VLM_LORA_PATTERN = r"prefix\.blocks\.\d+\.(attn\.(q|k|v|o)_proj|mlp\.(up|down)_proj)"
 EXPERT_LORA_PATTERN = r"expert\.blocks\.\d+\.((self_attn|cross_attn)\.(q|k|v|o)_proj|mlp\.(up|down)_proj)"
 
@@ -264,6 +264,17 @@ def _cell_targets(points: Tensor, grid: int, classes: int, column: int, what: st
     return out.view(batch, grid * grid, classes)
 
 
+def grayscale(obs: Observation) -> Observation:
+    """`obs` with every camera's image in luminance only (ITU-R BT.601 weights, the same value in
+    the three channels): shape and shading without hue. The kind loss on such copies asks the
+    encoder for kind features that do not depend on the colour a kind was seen in, and shows no
+    colour, so no held-out kind × colour composition, that the data did not."""
+    weights = torch.tensor([0.299, 0.587, 0.114])
+    images = {c: (img.float() @ weights.to(img.device)).round().clamp(0, 255).to(torch.uint8)[..., None].expand(*img.shape)
+              for c, img in obs.images.items()}
+    return Observation(images, obs.state, obs.image_masks)
+
+
 def word_classes(tokenizer: PromptTokenizer, kinds: Sequence[str], colours: Sequence[str]) -> Tensor:
     """(vocab size,) long: for each token id, the label class its word names (kind i -> i, colour j ->
     len(kinds) + j; -1: none). A kind named by two words ("moka pot") has no one token: none."""
@@ -473,6 +484,7 @@ class TinyVLA(nn.Module):
                            heads: Sequence[str] = ()) -> dict[str, Tensor]:
         """Per-sample losses of one forward: "flow", and those of the co-training `heads` named
         ("grounding": the prefix's localisation regression; "kinds": the encoder's kind head;
+        "gray_kinds": the same head on luminance-only copies of the images (`grayscale`);
         "colours": its colour head; "words": the prefix's word-cell head; "pointing": the expert's
         first cross-attention head on the thing to grasp)."""
         unknown = set(heads) - set(CO_TRAINING_HEADS)
@@ -487,7 +499,7 @@ class TinyVLA(nn.Module):
             if batch.grounding.shape != (rows, self.cfg.grounding_dim):
                 raise ValueError(f"grounding labels of shape {tuple(batch.grounding.shape)}, the head predicts "
                                  f"({rows}, {self.cfg.grounding_dim})")
-        if "kinds" in heads:
+        if "kinds" in heads or "gray_kinds" in heads:
             if not self.cfg.object_kinds:
                 raise ValueError("this model has no kind head (object_kinds = 0)")
             if batch.objects is None:
@@ -532,6 +544,8 @@ class TinyVLA(nn.Module):
             out["grounding"] = err.sum(1) / known.sum(1).clamp_min(1)
         if "kinds" in heads:
             out["kinds"] = self.kind_loss(features, batch.objects)
+        if "gray_kinds" in heads:
+            out["gray_kinds"] = self.kind_loss(self.encode_images(grayscale(batch.obs)), batch.objects)
         if "colours" in heads:
             out["colours"] = self.colour_loss(features, batch.objects)
         if "words" in heads:
