@@ -48,6 +48,7 @@ def read_cell(model: TinyVLA, cell, trials: int, split: str, suite: SuiteConfig)
         if model.cfg.word_gate:
             ids = model.tokenizer([s.prompt for s in scenes])[0]
             gate = torch.sigmoid(model.gate_logits(tokens, ids)).numpy()
+            ids = ids.tolist()
     kind_p, reads, colour_match, kind_match = [], [], [], []
     for i, s in enumerate(scenes):
         target = s.objects[s.goal.obj]
@@ -56,9 +57,8 @@ def read_cell(model: TinyVLA, cell, trials: int, split: str, suite: SuiteConfig)
         reads.append(kinds[i, at])
         if gate is not None:
             words = model.tokenizer.index
-            ids_i = model.tokenizer([s.prompt])[0][0].tolist()
-            colour_match.append(float(gate[i, ids_i.index(words[target.colour]), at]))
-            kind_match.append(float(gate[i, ids_i.index(words[target.kind]), at]))
+            colour_match.append(float(gate[i, ids[i].index(words[target.colour]), at]))
+            kind_match.append(float(gate[i, ids[i].index(words[target.kind]), at]))
     out = {"kind_p": float(np.mean(kind_p)), "reads": np.mean(reads, 0).tolist()}
     if gate is not None:
         out |= {"gate_colour": float(np.mean(colour_match)), "gate_kind": float(np.mean(kind_match))}
