@@ -421,7 +421,36 @@ def test_pretrain_gray_kind_weight_logs_its_loss(tmp_path):
     from delock.cli import main
 
     main(["pretrain", "--episodes", "4", "--batch-size", "4", "--warmup-steps", "1", "--size", "debug", "--steps", "2",
-          "--kind-weight", "1", "--gray-kind-weight", "2", "--out", str(tmp_path / "g")])
+          "--kind-weight", "1", "--gray-kind-weight", "2", "--gray-share", "0.5", "--out", str(tmp_path / "g")])
     rows = [json.loads(line) for line in (tmp_path / "g" / "metrics.jsonl").read_text().splitlines()]
     assert rows and all(r["gray_kinds_loss"] > 0 for r in rows)
-    assert json.loads((tmp_path / "g" / "model" / "metadata.json").read_text())["pretrain"]["gray_kind_weight"] == 2.0
+    recorded = json.loads((tmp_path / "g" / "model" / "metadata.json").read_text())["pretrain"]
+    assert recorded["gray_kind_weight"] == 2.0 and recorded["gray_share"] == 0.5
+
+
+def test_gray_share_takes_the_gray_kind_loss_on_a_random_subset_of_rows_and_leaves_the_flow_loss_alone():
+    from delock.pretrain import PretrainConfig, co_trained_loss
+
+    torch.manual_seed(0)
+    cfg = TinyVLAConfig.preset("debug", words=WORDS, object_kinds=3)
+    m = TinyVLA(cfg)
+    batch = _labelled_batch(cfg, {"third_person": [(0.1, 0.1, 1)], "wrist": [(0.8, 0.8, 2)]}, rows=8)
+    full = m(batch, torch.Generator().manual_seed(0), heads=("kinds", "gray_kinds"))
+    part = m(batch, torch.Generator().manual_seed(0), heads=("kinds", "gray_kinds"), gray_share=0.25)
+    assert full["gray_kinds"].shape == (8,) and part["gray_kinds"].shape == (2,)
+    torch.testing.assert_close(part["flow"], full["flow"])  # the rows are drawn after the flow noise
+    # each row's gray loss is that row's, whichever rows were drawn (the images differ row by row)
+    drawn = [int((full["gray_kinds"] - v).abs().argmin()) for v in part["gray_kinds"]]
+    assert len(set(drawn)) == 2
+    torch.testing.assert_close(part["gray_kinds"], full["gray_kinds"][drawn])
+    tiny = m(batch, torch.Generator().manual_seed(0), heads=("gray_kinds",), gray_share=0.01)
+    assert tiny["gray_kinds"].shape == (1,)  # at least one row
+    for bad in (0.0, 1.5):
+        with pytest.raises(ValueError, match="gray_share"):
+            m(batch, None, heads=("gray_kinds",), gray_share=bad)
+        with pytest.raises(ValueError, match="gray_share"):
+            co_trained_loss({"kinds": 1.0, "gray_kinds": 1.0}, gray_share=bad)
+        with pytest.raises(ValueError, match="gray_share"):
+            PretrainConfig(kind_weight=1.0, gray_kind_weight=1.0, gray_share=bad)
+    with pytest.raises(ValueError, match="gray_share needs"):
+        PretrainConfig(kind_weight=1.0, gray_share=0.5)  # a share of a loss that is not there

@@ -55,6 +55,16 @@ class Observation:
             else {k: v.repeat(n) for k, v in self.image_masks.items()},
         )
 
+    def rows(self, index: Tensor) -> "Observation":
+        """The observation's rows at `index` (a long tensor of batch positions)."""
+        return Observation(
+            images={k: v[index.to(v.device)] for k, v in self.images.items()},
+            state=self.state[index.to(self.state.device)],
+            image_masks=None
+            if self.image_masks is None
+            else {k: v[index.to(v.device)] for k, v in self.image_masks.items()},
+        )
+
 
 @dataclass(frozen=True)
 class PrefixAttention:

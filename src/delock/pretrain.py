@@ -82,6 +82,10 @@ class PretrainConfig:
     # colours only and calls a held-out green ball no ball at all; without hue it must tell kinds
     # by shape, and no held-out kind × colour composition is shown
     gray_kind_weight: float = 0.0
+    # the share of each batch's rows whose gray copies that loss sees (a random draw per step): the
+    # second encoder pass costs about what the first does, and a quarter of the rows brings the
+    # same expected gradient at about a quarter of the cost
+    gray_share: float = 1.0
     # the encoder's colour loss weight, likewise (0: none, no colour head; model card "Screening
     # stage-2 changes by fine-tuning"): each image token must say which colours stand in its cell,
     # one linear read-out for a colour on every kind
@@ -147,6 +151,10 @@ class PretrainConfig:
             raise ValueError(f"gray_kind_weight must be >= 0, got {self.gray_kind_weight}")
         if self.gray_kind_weight > 0 and not self.kind_weight > 0:
             raise ValueError("gray_kind_weight needs --kind-weight > 0: it trains the kind head on gray copies")
+        if not 0.0 < self.gray_share <= 1.0:
+            raise ValueError(f"gray_share must be in (0, 1], got {self.gray_share}")
+        if self.gray_share < 1.0 and not self.gray_kind_weight > 0:
+            raise ValueError("gray_share needs --gray-kind-weight > 0: it is the share of rows that loss sees")
         if self.colour_weight < 0:
             raise ValueError(f"colour_weight must be >= 0, got {self.colour_weight}")
         if self.word_weight < 0:
@@ -247,16 +255,20 @@ def vocabulary(prompts) -> tuple[str, ...]:
     return tuple(sorted(words))
 
 
-def co_trained_loss(weights: dict[str, float]):
+def co_trained_loss(weights: dict[str, float], gray_share: float = 1.0):
     """loss_fn for the trainer: flow loss + Σ weight · loss of each co-training head named
-    ("grounding": the prefix's localisation head; "kinds": the encoder's kind head; "colours": its
-    colour head; "words": the prefix's word-cell head; "pointing": the expert's first cross-attention head on the thing to grasp)."""
+    ("grounding": the prefix's localisation head; "kinds": the encoder's kind head; "gray_kinds":
+    it on luminance-only copies of a `gray_share` of the rows; "colours": its colour head; "words":
+    the prefix's word-cell head; "pointing": the expert's first cross-attention head on the thing to grasp)."""
     if not weights or any(not w > 0 for w in weights.values()):
         raise ValueError(f"co-training weights must be > 0, got {weights}")
+    if not 0.0 < gray_share <= 1.0:
+        raise ValueError(f"gray_share must be in (0, 1], got {gray_share}")
     heads = tuple(weights)
+    share = {"gray_share": gray_share} if "gray_kinds" in heads else {}
 
     def loss_fn(model, batch, generator):
-        losses = {k: v.mean() for k, v in model(batch, generator, heads=heads).items()}
+        losses = {k: v.mean() for k, v in model(batch, generator, heads=heads, **share).items()}
         total = losses["flow"] + sum(w * losses[k] for k, w in weights.items())
         return total, {f"{k}_loss": v.item() for k, v in losses.items()}
 
@@ -397,7 +409,7 @@ def pretrain_on(cfg: PretrainConfig, data, t_data: float, t0: float) -> Path:
     weights |= {"colours": cfg.colour_weight} if colours else {}
     weights |= {"words": cfg.word_weight} if words_grounded else {}
     weights |= {"pointing": cfg.pointing_weight} if cfg.pointing_weight > 0 else {}
-    loss = {"loss_fn": co_trained_loss(weights)} if weights else {}
+    loss = {"loss_fn": co_trained_loss(weights, cfg.gray_share)} if weights else {}
     batches = DatasetBatches([data], action_repr=cfg.action_repr, horizon=model_cfg.horizon,
                              first_frame_share=cfg.first_frame_share, grip_frame_share=cfg.grip_frame_share)
     train(model, batches, train_cfg, out, **loss)

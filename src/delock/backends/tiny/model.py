@@ -481,15 +481,19 @@ class TinyVLA(nn.Module):
         return losses["flow"], losses["grounding"]
 
     def co_training_losses(self, batch: TrainBatch, generator: torch.Generator | None = None,
-                           heads: Sequence[str] = ()) -> dict[str, Tensor]:
+                           heads: Sequence[str] = (), gray_share: float = 1.0) -> dict[str, Tensor]:
         """Per-sample losses of one forward: "flow", and those of the co-training `heads` named
         ("grounding": the prefix's localisation regression; "kinds": the encoder's kind head;
-        "gray_kinds": the same head on luminance-only copies of the images (`grayscale`);
+        "gray_kinds": the same head on luminance-only copies of the images (`grayscale`), on a
+        random `gray_share` of the rows only (at least one; its tensor has one loss per row drawn):
+        the second encoder pass costs about as much as the first;
         "colours": its colour head; "words": the prefix's word-cell head; "pointing": the expert's
         first cross-attention head on the thing to grasp)."""
         unknown = set(heads) - set(CO_TRAINING_HEADS)
         if unknown:
             raise ValueError(f"unknown co-training heads {sorted(unknown)}; this model has {', '.join(CO_TRAINING_HEADS)}")
+        if not 0.0 < gray_share <= 1.0:
+            raise ValueError(f"gray_share must be in (0, 1], got {gray_share}")
         rows = batch.actions.shape[0]
         if "grounding" in heads:
             if not self.cfg.grounding_dim:
@@ -545,7 +549,11 @@ class TinyVLA(nn.Module):
         if "kinds" in heads:
             out["kinds"] = self.kind_loss(features, batch.objects)
         if "gray_kinds" in heads:
-            out["gray_kinds"] = self.kind_loss(self.encode_images(grayscale(batch.obs)), batch.objects)
+            obs, objects = batch.obs, batch.objects
+            if gray_share < 1.0:  # drawn after the flow pass, so its noise is the one without a share
+                keep = torch.randperm(rows, generator=generator)[:max(1, round(gray_share * rows))]
+                obs, objects = obs.rows(keep), {c: o[keep.to(o.device)] for c, o in objects.items()}
+            out["gray_kinds"] = self.kind_loss(self.encode_images(grayscale(obs)), objects)
         if "colours" in heads:
             out["colours"] = self.colour_loss(features, batch.objects)
         if "words" in heads:
@@ -677,12 +685,12 @@ class TinyVLA(nn.Module):
                 "prefix.state_proj.*")
 
     def forward(self, batch: TrainBatch, generator: torch.Generator | None = None,
-                with_grounding: bool = False, heads: Sequence[str] = ()
+                with_grounding: bool = False, heads: Sequence[str] = (), gray_share: float = 1.0
                 ) -> Tensor | tuple[Tensor, Tensor] | dict[str, Tensor]:
         """Per-sample flow loss (with_grounding: and grounding loss; heads: every loss by name,
         `co_training_losses`): the trainer calls the module, so DDP wrappers see a forward."""
         if heads:
-            return self.co_training_losses(batch, generator, heads)
+            return self.co_training_losses(batch, generator, heads, gray_share)
         if with_grounding:
             return self.flow_and_grounding_loss(batch, generator)
         return self.flow_loss(batch, generator)
