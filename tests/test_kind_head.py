@@ -454,3 +454,13 @@ def test_gray_share_takes_the_gray_kind_loss_on_a_random_subset_of_rows_and_leav
             PretrainConfig(kind_weight=1.0, gray_kind_weight=1.0, gray_share=bad)
     with pytest.raises(ValueError, match="gray_share needs"):
         PretrainConfig(kind_weight=1.0, gray_share=0.5)  # a share of a loss that is not there
+
+
+
+def test_observation_rows_keeps_each_rows_images_state_and_camera_masks():
+    obs = Observation({"c": torch.arange(3, dtype=torch.uint8).view(3, 1, 1, 1).expand(3, 4, 4, 3)},
+                      torch.arange(3.0)[:, None].expand(3, 2), {"c": torch.tensor([True, False, True])})
+    picked = obs.rows(torch.tensor([2, 1]))
+    assert picked.batch_size == 2 and picked.images["c"][:, 0, 0, 0].tolist() == [2, 1]
+    assert picked.state[:, 0].tolist() == [2.0, 1.0] and picked.image_masks["c"].tolist() == [True, False]
+    assert Observation(obs.images, obs.state).rows(torch.tensor([0])).image_masks is None
