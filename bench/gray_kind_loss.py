@@ -2,9 +2,9 @@
 pre-training step of v7's model (8 × 8 merged to 4 × 4, kind head; one process's share of a
 batch of 32 over `--processes 2`, one CPU thread; flow + kind loss, forward + backward + AdamW).
 Arms: no gray loss; the gray copies of every row; of a quarter of the rows (`--gray-share 0.25`).
-Prints medians and the ratio to the step without the gray loss.
+The arms take turns, round by round; prints medians and the ratio to the step without it.
 
-    python bench/gray_kind_loss.py [--steps 25] [--batch 16]
+    python bench/gray_kind_loss.py [--steps 5] [--rounds 8] [--batch 16]
 """
 
 from __future__ import annotations
@@ -32,7 +32,8 @@ def co_trained(share: float | None):
     return loss
 
 
-def step_times(loss_of, steps: int, batch: int) -> list[float]:
+def make_step(loss_of, batch: int):
+    """One arm's model, optimiser and batch; returns a function that times one training step."""
     torch.manual_seed(0)
     cfg = TinyVLAConfig.preset("base", words=vocabulary([]), grounding_dim=4, stem_channels=(16, 48),
                                token_merge=2, object_kinds=KINDS)
@@ -43,29 +44,37 @@ def step_times(loss_of, steps: int, batch: int) -> list[float]:
     objects = {c: torch.tensor([[0.3, 0.4, 1.0], [0.7, 0.6, 2.0]]).expand(batch, 2, 3).clone() for c in cfg.cameras}
     data = TrainBatch(Observation(images, torch.randn(batch, cfg.state_dim)), ("put red mug on plate",) * batch,
                       torch.randn(batch, cfg.horizon, cfg.action_dim), objects=objects)
-    times = []
-    for _ in range(steps + 5):  # the first 5 warm up the allocator
+
+    def step() -> float:
         t0 = time.perf_counter()
         loss_of(model, data).backward()
         optimizer.step()
         optimizer.zero_grad()
-        times.append(time.perf_counter() - t0)
-    return times[5:]
+        return time.perf_counter() - t0
+    return step
 
 
 def main() -> None:
     ap = argparse.ArgumentParser()
-    ap.add_argument("--steps", type=int, default=25)
+    ap.add_argument("--steps", type=int, default=5, help="steps per arm per round")
+    ap.add_argument("--rounds", type=int, default=8, help="rounds over the arms (interleaved: this VM's speed drifts)")
     ap.add_argument("--batch", type=int, default=16)
     args = ap.parse_args()
     torch.set_num_threads(1)
     arms = {"no gray loss": co_trained(None), "gray, every row": co_trained(1.0),
             "gray, a quarter of the rows": co_trained(0.25)}
-    base = None
-    for name, loss_of in arms.items():
-        median = statistics.median(step_times(loss_of, args.steps, args.batch)) * 1e3
-        base = base or median
-        print(f"{name:28s} {median:7.1f} ms/step  ×{median / base:.2f}")
+    steps = {name: make_step(loss_of, args.batch) for name, loss_of in arms.items()}
+    for step in steps.values():  # warm up the allocator
+        for _ in range(3):
+            step()
+    times: dict[str, list[float]] = {name: [] for name in arms}
+    for _ in range(args.rounds):
+        for name, step in steps.items():
+            times[name] += [step() for _ in range(args.steps)]
+    base = statistics.median(times["no gray loss"])
+    for name, t in times.items():
+        median = statistics.median(t)
+        print(f"{name:28s} {median * 1e3:7.1f} ms/step  ×{median / base:.2f}")
 
 
 if __name__ == "__main__":

@@ -83,8 +83,8 @@ class PretrainConfig:
     # by shape, and no held-out kind × colour composition is shown
     gray_kind_weight: float = 0.0
     # the share of each batch's rows whose gray copies that loss sees (a random draw per step): the
-    # second encoder pass costs about what the first does, and a quarter of the rows brings the
-    # same expected gradient at about a quarter of the cost
+    # second encoder pass over every row costs two-thirds of a step, over a quarter of them a fifth,
+    # for the same expected gradient (bench/gray_kind_loss.py)
     gray_share: float = 1.0
     # the encoder's colour loss weight, likewise (0: none, no colour head; model card "Screening
     # stage-2 changes by fine-tuning"): each image token must say which colours stand in its cell,

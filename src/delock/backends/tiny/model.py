@@ -486,7 +486,7 @@ class TinyVLA(nn.Module):
         ("grounding": the prefix's localisation regression; "kinds": the encoder's kind head;
         "gray_kinds": the same head on luminance-only copies of the images (`grayscale`), on a
         random `gray_share` of the rows only (at least one; its tensor has one loss per row drawn):
-        the second encoder pass costs about as much as the first;
+        the second encoder pass over every row costs two-thirds of a step, `bench/gray_kind_loss.py`;
         "colours": its colour head; "words": the prefix's word-cell head; "pointing": the expert's
         first cross-attention head on the thing to grasp)."""
         unknown = set(heads) - set(CO_TRAINING_HEADS)
