@@ -464,3 +464,56 @@ def test_observation_rows_keeps_each_rows_images_state_and_camera_masks():
     assert picked.batch_size == 2 and picked.images["c"][:, 0, 0, 0].tolist() == [2, 1]
     assert picked.state[:, 0].tolist() == [2.0, 1.0] and picked.image_masks["c"].tolist() == [True, False]
     assert Observation(obs.images, obs.state).rows(torch.tensor([0])).image_masks is None
+
+
+def test_cell_flattened_copies_keep_each_cells_mean_colour_and_drop_the_shapes_within_it():
+    from delock.backends.tiny.model import cell_flattened
+
+    img = torch.zeros(1, 4, 4, 3, dtype=torch.uint8)
+    img[0, 0, 0] = torch.tensor([200, 40, 0], dtype=torch.uint8)  # one bright pixel in the top-left 2 × 2 block
+    img[0, 2:, 2:] = torch.tensor([10, 20, 30], dtype=torch.uint8)  # a uniform bottom-right block
+    flat = cell_flattened(Observation({"c": img}, torch.zeros(1, 3)), 2).images["c"]
+    assert flat.dtype == torch.uint8 and flat.shape == img.shape
+    assert flat[0, :2, :2].reshape(-1, 3).tolist() == [[50, 10, 0]] * 4  # the block's mean, everywhere in it
+    assert flat[0, 2:, 2:].reshape(-1, 3).tolist() == [[10, 20, 30]] * 4  # a uniform block is unchanged
+    assert flat[0, :2, 2:].eq(0).all()
+    # two shapes of one colour in one cell, of the same area, give the same copy
+    a, b = torch.zeros(1, 4, 4, 3, dtype=torch.uint8), torch.zeros(1, 4, 4, 3, dtype=torch.uint8)
+    a[0, 0, :2], b[0, :2, 0] = 90, 90
+    fa, fb = (cell_flattened(Observation({"c": x}, torch.zeros(1, 3)), 2).images["c"] for x in (a, b))
+    assert torch.equal(fa, fb)
+    with pytest.raises(ValueError, match="does not split"):
+        cell_flattened(Observation({"c": torch.zeros(1, 5, 5, 3, dtype=torch.uint8)}, torch.zeros(1, 3)), 2)
+
+
+def test_flat_colour_loss_is_the_colour_loss_on_flattened_copies_of_a_share_of_the_rows(tmp_path):
+    from delock.backends.tiny.model import cell_flattened
+    from delock.cli import main
+    from delock.pretrain import PretrainConfig
+
+    torch.manual_seed(0)
+    cfg = TinyVLAConfig.preset("debug", words=WORDS, object_kinds=3, object_colours=2)
+    m = TinyVLA(cfg)
+    batch = _coloured_batch(cfg, rows=8)
+    out = m(batch, torch.Generator().manual_seed(0), heads=("colours", "flat_colours"))
+    flat = cell_flattened(batch.obs, cfg.vision_grid)
+    torch.testing.assert_close(out["flat_colours"], m.colour_loss(m.encode_images(flat), batch.objects))
+    assert not torch.allclose(out["flat_colours"], out["colours"])
+    part = m(batch, torch.Generator().manual_seed(0), heads=("colours", "flat_colours"), flat_share=0.25)
+    assert part["flat_colours"].shape == (2,)
+    torch.testing.assert_close(part["flow"], out["flow"])
+    with pytest.raises(ValueError, match="no colour head"):
+        TinyVLA(TinyVLAConfig.preset("debug", words=WORDS, object_kinds=3))(batch, heads=("flat_colours",))
+    with pytest.raises(ValueError, match="flat_share"):
+        m(batch, None, heads=("flat_colours",), flat_share=0.0)
+    with pytest.raises(ValueError, match="flat_colour_weight needs"):
+        PretrainConfig(flat_colour_weight=1.0)
+    with pytest.raises(ValueError, match="flat_share needs"):
+        PretrainConfig(colour_weight=1.0, flat_share=0.5)
+    main(["pretrain", "--episodes", "4", "--batch-size", "4", "--warmup-steps", "1", "--size", "debug", "--steps", "2",
+          "--kind-weight", "1", "--colour-weight", "1", "--flat-colour-weight", "1", "--flat-share", "0.5",
+          "--out", str(tmp_path / "f")])
+    rows = [json.loads(line) for line in (tmp_path / "f" / "metrics.jsonl").read_text().splitlines()]
+    assert rows and all(r["flat_colours_loss"] > 0 for r in rows)
+    recorded = json.loads((tmp_path / "f" / "model" / "metadata.json").read_text())["pretrain"]
+    assert recorded["flat_colour_weight"] == 1.0 and recorded["flat_share"] == 0.5

@@ -90,6 +90,11 @@ class PretrainConfig:
     # stage-2 changes by fine-tuning"): each image token must say which colours stand in its cell,
     # one linear read-out for a colour on every kind
     colour_weight: float = 0.0
+    # with the colour head: its loss again on copies whose every encoder cell is flattened to its
+    # mean colour (0: none; `model.cell_flattened`), the mirror of the gray copies: colours told
+    # without shape, and no kind shown, so no held-out kind × colour composition either
+    flat_colour_weight: float = 0.0
+    flat_share: float = 1.0        # the share of each batch's rows whose flattened copies that loss sees
     # the prefix's word-cell loss weight, likewise (0: none, no head; model card "Screening stage-2
     # changes by fine-tuning"): each prompt word that names a kind or a colour must pick out the
     # image cells where it stands (`TinyVLA.word_cell_loss`)
@@ -157,6 +162,14 @@ class PretrainConfig:
             raise ValueError("gray_share needs --gray-kind-weight > 0: it is the share of rows that loss sees")
         if self.colour_weight < 0:
             raise ValueError(f"colour_weight must be >= 0, got {self.colour_weight}")
+        if self.flat_colour_weight < 0:
+            raise ValueError(f"flat_colour_weight must be >= 0, got {self.flat_colour_weight}")
+        if self.flat_colour_weight > 0 and not self.colour_weight > 0:
+            raise ValueError("flat_colour_weight needs --colour-weight > 0: it trains the colour head on flattened copies")
+        if not 0.0 < self.flat_share <= 1.0:
+            raise ValueError(f"flat_share must be in (0, 1], got {self.flat_share}")
+        if self.flat_share < 1.0 and not self.flat_colour_weight > 0:
+            raise ValueError("flat_share needs --flat-colour-weight > 0: it is the share of rows that loss sees")
         if self.word_weight < 0:
             raise ValueError(f"word_weight must be >= 0, got {self.word_weight}")
         if self.word_gate and not self.word_weight > 0:
@@ -255,17 +268,20 @@ def vocabulary(prompts) -> tuple[str, ...]:
     return tuple(sorted(words))
 
 
-def co_trained_loss(weights: dict[str, float], gray_share: float = 1.0):
+def co_trained_loss(weights: dict[str, float], gray_share: float = 1.0, flat_share: float = 1.0):
     """loss_fn for the trainer: flow loss + Σ weight · loss of each co-training head named
     ("grounding": the prefix's localisation head; "kinds": the encoder's kind head; "gray_kinds":
-    it on luminance-only copies of a `gray_share` of the rows; "colours": its colour head; "words":
-    the prefix's word-cell head; "pointing": the expert's first cross-attention head on the thing to grasp)."""
+    it on luminance-only copies of a `gray_share` of the rows; "colours": its colour head;
+    "flat_colours": it on cell-flattened copies of a `flat_share` of the rows; "words": the
+    prefix's word-cell head; "pointing": the expert's first cross-attention head on the thing to grasp)."""
     if not weights or any(not w > 0 for w in weights.values()):
         raise ValueError(f"co-training weights must be > 0, got {weights}")
-    if not 0.0 < gray_share <= 1.0:
-        raise ValueError(f"gray_share must be in (0, 1], got {gray_share}")
+    for name, value in (("gray_share", gray_share), ("flat_share", flat_share)):
+        if not 0.0 < value <= 1.0:
+            raise ValueError(f"{name} must be in (0, 1], got {value}")
     heads = tuple(weights)
-    share = {"gray_share": gray_share} if "gray_kinds" in heads else {}
+    share = ({"gray_share": gray_share} if "gray_kinds" in heads else {}) | (
+        {"flat_share": flat_share} if "flat_colours" in heads else {})
 
     def loss_fn(model, batch, generator):
         losses = {k: v.mean() for k, v in model(batch, generator, heads=heads, **share).items()}
@@ -407,9 +423,10 @@ def pretrain_on(cfg: PretrainConfig, data, t_data: float, t0: float) -> Path:
     weights |= {"kinds": cfg.kind_weight} if kinds else {}
     weights |= {"gray_kinds": cfg.gray_kind_weight} if cfg.gray_kind_weight > 0 else {}
     weights |= {"colours": cfg.colour_weight} if colours else {}
+    weights |= {"flat_colours": cfg.flat_colour_weight} if cfg.flat_colour_weight > 0 else {}
     weights |= {"words": cfg.word_weight} if words_grounded else {}
     weights |= {"pointing": cfg.pointing_weight} if cfg.pointing_weight > 0 else {}
-    loss = {"loss_fn": co_trained_loss(weights, cfg.gray_share)} if weights else {}
+    loss = {"loss_fn": co_trained_loss(weights, cfg.gray_share, cfg.flat_share)} if weights else {}
     batches = DatasetBatches([data], action_repr=cfg.action_repr, horizon=model_cfg.horizon,
                              first_frame_share=cfg.first_frame_share, grip_frame_share=cfg.grip_frame_share)
     train(model, batches, train_cfg, out, **loss)

@@ -44,7 +44,7 @@ from delock.checkpoint import (CheckpointError, atomic_write_bytes, atomic_write
 from delock.flow import flow_matching_pair, sample_flow_time
 from delock.policy import Observation, PrefixAttention, TrainBatch
 
-CO_TRAINING_HEADS = ("grounding", "kinds", "gray_kinds", "colours", "words", "pointing")  # `TinyVLA.co_training_losses`
+CO_TRAINING_HEADS = ("grounding", "kinds", "gray_kinds", "colours", "flat_colours", "words", "pointing")  # `TinyVLA.co_training_losses`
 VLM_LORA_PATTERN = r"prefix\.blocks\.\d+\.(attn\.(q|k|v|o)_proj|mlp\.(up|down)_proj)"
 EXPERT_LORA_PATTERN = r"expert\.blocks\.\d+\.((self_attn|cross_attn)\.(q|k|v|o)_proj|mlp\.(up|down)_proj)"
 
@@ -275,6 +275,23 @@ def grayscale(obs: Observation) -> Observation:
     return Observation(images, obs.state, obs.image_masks)
 
 
+def cell_flattened(obs: Observation, cells: int) -> Observation:
+    """`obs` with every camera's image cut into `cells` × `cells` blocks, each block filled with its
+    mean colour (rounded): hue kept, the shapes within a block gone. The colour loss on such copies
+    at the encoder's own grid asks for colour features that do not depend on the kind a colour
+    was seen on, and shows no kind, so no held-out kind × colour composition, that the data did not."""
+    images = {}
+    for c, img in obs.images.items():
+        side = img.shape[1]
+        if img.shape[1] != img.shape[2] or side % cells:
+            raise ValueError(f"camera {c!r}: a {tuple(img.shape[1:3])} image does not split into {cells} × {cells} blocks")
+        k = side // cells
+        means = F.avg_pool2d(img.permute(0, 3, 1, 2).float(), k)  # (B, 3, cells, cells)
+        flat = means.round().clamp(0, 255).to(torch.uint8).repeat_interleave(k, 2).repeat_interleave(k, 3)
+        images[c] = flat.permute(0, 2, 3, 1).contiguous()
+    return Observation(images, obs.state, obs.image_masks)
+
+
 def word_classes(tokenizer: PromptTokenizer, kinds: Sequence[str], colours: Sequence[str]) -> Tensor:
     """(vocab size,) long: for each token id, the label class its word names (kind i -> i, colour j ->
     len(kinds) + j; -1: none). A kind named by two words ("moka pot") has no one token: none."""
@@ -481,19 +498,22 @@ class TinyVLA(nn.Module):
         return losses["flow"], losses["grounding"]
 
     def co_training_losses(self, batch: TrainBatch, generator: torch.Generator | None = None,
-                           heads: Sequence[str] = (), gray_share: float = 1.0) -> dict[str, Tensor]:
+                           heads: Sequence[str] = (), gray_share: float = 1.0, flat_share: float = 1.0
+                           ) -> dict[str, Tensor]:
         """Per-sample losses of one forward: "flow", and those of the co-training `heads` named
         ("grounding": the prefix's localisation regression; "kinds": the encoder's kind head;
         "gray_kinds": the same head on luminance-only copies of the images (`grayscale`), on a
         random `gray_share` of the rows only (at least one; its tensor has one loss per row drawn):
         the second encoder pass over every row costs two-thirds of a step, `bench/gray_kind_loss.py`;
-        "colours": its colour head; "words": the prefix's word-cell head; "pointing": the expert's
-        first cross-attention head on the thing to grasp)."""
+        "colours": its colour head; "flat_colours": that head on copies flattened to the encoder's
+        cells (`cell_flattened`), on a random `flat_share` of the rows likewise; "words": the
+        prefix's word-cell head; "pointing": the expert's first cross-attention head on the thing to grasp)."""
         unknown = set(heads) - set(CO_TRAINING_HEADS)
         if unknown:
             raise ValueError(f"unknown co-training heads {sorted(unknown)}; this model has {', '.join(CO_TRAINING_HEADS)}")
-        if not 0.0 < gray_share <= 1.0:
-            raise ValueError(f"gray_share must be in (0, 1], got {gray_share}")
+        for name, share in (("gray_share", gray_share), ("flat_share", flat_share)):
+            if not 0.0 < share <= 1.0:
+                raise ValueError(f"{name} must be in (0, 1], got {share}")
         rows = batch.actions.shape[0]
         if "grounding" in heads:
             if not self.cfg.grounding_dim:
@@ -521,7 +541,7 @@ class TinyVLA(nn.Module):
             missing = [c for c in self.cfg.cameras if c not in batch.objects]
             if missing:
                 raise ValueError(f"the batch has no object labels for cameras {missing}")
-        if "colours" in heads:
+        if "colours" in heads or "flat_colours" in heads:
             if not self.cfg.object_colours:
                 raise ValueError("this model has no colour head (object_colours = 0)")
             if batch.objects is None or any(batch.objects[c].shape[-1] < 4 for c in self.cfg.cameras if c in batch.objects):
@@ -556,6 +576,12 @@ class TinyVLA(nn.Module):
             out["gray_kinds"] = self.kind_loss(self.encode_images(grayscale(obs)), objects)
         if "colours" in heads:
             out["colours"] = self.colour_loss(features, batch.objects)
+        if "flat_colours" in heads:
+            obs, objects = batch.obs, batch.objects
+            if flat_share < 1.0:  # drawn after the flow pass (and the gray rows), as those are
+                keep = torch.randperm(rows, generator=generator)[:max(1, round(flat_share * rows))]
+                obs, objects = obs.rows(keep), {c: o[keep.to(o.device)] for c, o in objects.items()}
+            out["flat_colours"] = self.colour_loss(self.encode_images(cell_flattened(obs, self.cfg.vision_grid)), objects)
         if "words" in heads:
             if self.cfg.word_gate:
                 logits = self.gate_logits(features.tokens, self.tokenizer(batch.prompts)[0])
@@ -685,12 +711,12 @@ class TinyVLA(nn.Module):
                 "prefix.state_proj.*")
 
     def forward(self, batch: TrainBatch, generator: torch.Generator | None = None,
-                with_grounding: bool = False, heads: Sequence[str] = (), gray_share: float = 1.0
-                ) -> Tensor | tuple[Tensor, Tensor] | dict[str, Tensor]:
+                with_grounding: bool = False, heads: Sequence[str] = (), gray_share: float = 1.0,
+                flat_share: float = 1.0) -> Tensor | tuple[Tensor, Tensor] | dict[str, Tensor]:
         """Per-sample flow loss (with_grounding: and grounding loss; heads: every loss by name,
         `co_training_losses`): the trainer calls the module, so DDP wrappers see a forward."""
         if heads:
-            return self.co_training_losses(batch, generator, heads, gray_share)
+            return self.co_training_losses(batch, generator, heads, gray_share, flat_share)
         if with_grounding:
             return self.flow_and_grounding_loss(batch, generator)
         return self.flow_loss(batch, generator)
