@@ -152,24 +152,20 @@ class PretrainConfig:
             raise ValueError(f"grounding_weight must be >= 0, got {self.grounding_weight}")
         if self.kind_weight < 0:
             raise ValueError(f"kind_weight must be >= 0, got {self.kind_weight}")
-        if self.gray_kind_weight < 0:
-            raise ValueError(f"gray_kind_weight must be >= 0, got {self.gray_kind_weight}")
-        if self.gray_kind_weight > 0 and not self.kind_weight > 0:
-            raise ValueError("gray_kind_weight needs --kind-weight > 0: it trains the kind head on gray copies")
-        if not 0.0 < self.gray_share <= 1.0:
-            raise ValueError(f"gray_share must be in (0, 1], got {self.gray_share}")
-        if self.gray_share < 1.0 and not self.gray_kind_weight > 0:
-            raise ValueError("gray_share needs --gray-kind-weight > 0: it is the share of rows that loss sees")
         if self.colour_weight < 0:
             raise ValueError(f"colour_weight must be >= 0, got {self.colour_weight}")
-        if self.flat_colour_weight < 0:
-            raise ValueError(f"flat_colour_weight must be >= 0, got {self.flat_colour_weight}")
-        if self.flat_colour_weight > 0 and not self.colour_weight > 0:
-            raise ValueError("flat_colour_weight needs --colour-weight > 0: it trains the colour head on flattened copies")
-        if not 0.0 < self.flat_share <= 1.0:
-            raise ValueError(f"flat_share must be in (0, 1], got {self.flat_share}")
-        if self.flat_share < 1.0 and not self.flat_colour_weight > 0:
-            raise ValueError("flat_share needs --flat-colour-weight > 0: it is the share of rows that loss sees")
+        # the losses on copies of the images: their weight, their share of rows, the head they train
+        for copy, share, head, what in (("gray_kind_weight", "gray_share", "kind_weight", "kind head on gray"),
+                                        ("flat_colour_weight", "flat_share", "colour_weight", "colour head on flattened")):
+            weight, rows = getattr(self, copy), getattr(self, share)
+            if weight < 0:
+                raise ValueError(f"{copy} must be >= 0, got {weight}")
+            if weight > 0 and not getattr(self, head) > 0:
+                raise ValueError(f"{copy} needs --{head.replace('_', '-')} > 0: it trains the {what} copies")
+            if not 0.0 < rows <= 1.0:
+                raise ValueError(f"{share} must be in (0, 1], got {rows}")
+            if rows < 1.0 and not weight > 0:
+                raise ValueError(f"{share} needs --{copy.replace('_', '-')} > 0: it is the share of rows that loss sees")
         if self.word_weight < 0:
             raise ValueError(f"word_weight must be >= 0, got {self.word_weight}")
         if self.word_gate and not self.word_weight > 0:

@@ -275,6 +275,17 @@ def grayscale(obs: Observation) -> Observation:
     return Observation(images, obs.state, obs.image_masks)
 
 
+def share_of_rows(batch: TrainBatch, share: float, generator: torch.Generator | None = None
+                  ) -> tuple[Observation, Mapping[str, Tensor]]:
+    """The batch's observation and object labels at a random `share` of its rows (at least one;
+    every row, undrawn, at share 1), for a loss on copies of the images."""
+    if share >= 1.0:
+        return batch.obs, batch.objects
+    rows = batch.actions.shape[0]
+    keep = torch.randperm(rows, generator=generator)[:max(1, round(share * rows))]
+    return batch.obs.rows(keep), {c: o[keep.to(o.device)] for c, o in batch.objects.items()}
+
+
 def cell_flattened(obs: Observation, cells: int) -> Observation:
     """`obs` with every camera's image cut into `cells` × `cells` blocks, each block filled with its
     mean colour (rounded): hue kept, the shapes within a block gone. The colour loss on such copies
@@ -568,19 +579,14 @@ class TinyVLA(nn.Module):
             out["grounding"] = err.sum(1) / known.sum(1).clamp_min(1)
         if "kinds" in heads:
             out["kinds"] = self.kind_loss(features, batch.objects)
+        # the copies' rows are drawn after the flow pass (gray first), so its noise is the one without a share
         if "gray_kinds" in heads:
-            obs, objects = batch.obs, batch.objects
-            if gray_share < 1.0:  # drawn after the flow pass, so its noise is the one without a share
-                keep = torch.randperm(rows, generator=generator)[:max(1, round(gray_share * rows))]
-                obs, objects = obs.rows(keep), {c: o[keep.to(o.device)] for c, o in objects.items()}
+            obs, objects = share_of_rows(batch, gray_share, generator)
             out["gray_kinds"] = self.kind_loss(self.encode_images(grayscale(obs)), objects)
         if "colours" in heads:
             out["colours"] = self.colour_loss(features, batch.objects)
         if "flat_colours" in heads:
-            obs, objects = batch.obs, batch.objects
-            if flat_share < 1.0:  # drawn after the flow pass (and the gray rows), as those are
-                keep = torch.randperm(rows, generator=generator)[:max(1, round(flat_share * rows))]
-                obs, objects = obs.rows(keep), {c: o[keep.to(o.device)] for c, o in objects.items()}
+            obs, objects = share_of_rows(batch, flat_share, generator)
             out["flat_colours"] = self.colour_loss(self.encode_images(cell_flattened(obs, self.cfg.vision_grid)), objects)
         if "words" in heads:
             if self.cfg.word_gate:
