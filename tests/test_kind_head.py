@@ -517,3 +517,49 @@ def test_flat_colour_loss_is_the_colour_loss_on_flattened_copies_of_a_share_of_t
     assert rows and all(r["flat_colours_loss"] > 0 for r in rows)
     recorded = json.loads((tmp_path / "f" / "model" / "metadata.json").read_text())["pretrain"]
     assert recorded["flat_colour_weight"] == 1.0 and recorded["flat_share"] == 0.5
+
+
+def test_flat_word_loss_trains_the_gates_colour_words_alone_on_the_flattened_copies(tmp_path):
+    from delock.backends.tiny.model import cell_flattened
+    from delock.cli import main
+    from delock.pretrain import PretrainConfig
+
+    torch.manual_seed(0)
+    words = ("put", "red", "blue", "mug", "cup", "on", "plate")
+    cfg = TinyVLAConfig.preset("debug", words=words, object_kinds=3, object_colours=2, word_gate=True,
+                               kind_words=("mug", "cup", "block"), colour_words=("red", "blue"))
+    m = TinyVLA(cfg)
+    base = _coloured_batch(cfg, rows=4)
+    prompts = ("put blue cup on plate", "put cup on plate", "put red mug on plate", "put blue cup on plate")
+    batch = TrainBatch(base.obs, prompts, base.actions, objects=base.objects)
+    out = m(batch, torch.Generator().manual_seed(0), heads=("flat_words",))
+    flat = m.encode_images(cell_flattened(batch.obs, cfg.vision_grid))
+    ids = m.tokenizer(list(prompts))[0]
+    logits = m.gate_logits(flat.tokens, ids)
+    # closed form for row 0: the BCE of the "blue" token's matches against where blue stands, the kind word not counted
+    blue = torch.cat([colour_targets(batch.objects[c], cfg.grid, 2)[0, :, 1] for c in cfg.cameras])
+    at = ids[0].tolist().index(m.tokenizer.index["blue"])
+    seen = flat.mask[0].float()
+    bce = torch.nn.functional.binary_cross_entropy_with_logits(logits[0, at], blue, reduction="none")
+    torch.testing.assert_close(out["flat_words"][0], (bce * seen).sum() / seen.sum())
+    assert out["flat_words"][1] == 0  # a prompt without a colour word
+    full = m.word_cell_loss(logits, flat.mask, prompts, batch.objects)
+    assert not torch.allclose(out["flat_words"][0], full[0])  # the kind word counts there, not here
+    # one draw of rows and one encoder pass for both flattened losses: the colour loss is the one without it
+    both = m(batch, torch.Generator().manual_seed(0), heads=("colours", "flat_colours", "flat_words"), flat_share=0.5)
+    alone = m(batch, torch.Generator().manual_seed(0), heads=("colours", "flat_colours"), flat_share=0.5)
+    torch.testing.assert_close(both["flat_colours"], alone["flat_colours"])
+    assert both["flat_words"].shape == (2,)
+    with pytest.raises(ValueError, match="flat_words needs the word gate"):
+        TinyVLA(dataclasses.replace(cfg, word_gate=False))(batch, heads=("flat_words",))
+    with pytest.raises(ValueError, match="flat_word_weight needs --word-gate"):
+        PretrainConfig(flat_word_weight=1.0)
+    with pytest.raises(ValueError, match="flat_word_weight must be"):
+        PretrainConfig(word_weight=1.0, word_gate=True, flat_word_weight=-1.0)
+    PretrainConfig(word_weight=1.0, word_gate=True, flat_word_weight=1.0, flat_share=0.5)  # its share, no colour loss
+    main(["pretrain", "--episodes", "4", "--batch-size", "4", "--warmup-steps", "1", "--size", "debug", "--steps", "2",
+          "--word-weight", "1", "--word-gate", "--flat-word-weight", "2", "--flat-share", "0.5", "--out", str(tmp_path / "w")])
+    rows = [json.loads(line) for line in (tmp_path / "w" / "metrics.jsonl").read_text().splitlines()]
+    assert rows and all("flat_words_loss" in r for r in rows)
+    recorded = json.loads((tmp_path / "w" / "model" / "metadata.json").read_text())["pretrain"]
+    assert recorded["flat_word_weight"] == 2.0 and recorded["flat_share"] == 0.5

@@ -94,7 +94,11 @@ class PretrainConfig:
     # mean colour (0: none; `model.cell_flattened`), the mirror of the gray copies: colours told
     # without shape, and no kind shown, so no held-out kind × colour composition either
     flat_colour_weight: float = 0.0
-    flat_share: float = 1.0        # the share of each batch's rows whose flattened copies that loss sees
+    # with the word gate: its colour words' cell loss on the same flattened copies (0: none): a
+    # colour word must find its colour where no kind shows, so that "green" matches a green thing
+    # of a kind it was never seen on
+    flat_word_weight: float = 0.0
+    flat_share: float = 1.0        # the share of each batch's rows whose flattened copies those losses see
     # the prefix's word-cell loss weight, likewise (0: none, no head; model card "Screening stage-2
     # changes by fine-tuning"): each prompt word that names a kind or a colour must pick out the
     # image cells where it stands (`TinyVLA.word_cell_loss`)
@@ -164,8 +168,12 @@ class PretrainConfig:
                 raise ValueError(f"{copy} needs --{head.replace('_', '-')} > 0: it trains the {what} copies")
             if not 0.0 < rows <= 1.0:
                 raise ValueError(f"{share} must be in (0, 1], got {rows}")
-            if rows < 1.0 and not weight > 0:
+            if rows < 1.0 and not weight > 0 and not (share == "flat_share" and self.flat_word_weight > 0):
                 raise ValueError(f"{share} needs --{copy.replace('_', '-')} > 0: it is the share of rows that loss sees")
+        if self.flat_word_weight < 0:
+            raise ValueError(f"flat_word_weight must be >= 0, got {self.flat_word_weight}")
+        if self.flat_word_weight > 0 and not self.word_gate:
+            raise ValueError("flat_word_weight needs --word-gate: it trains the gate's colour words on flattened copies")
         if self.word_weight < 0:
             raise ValueError(f"word_weight must be >= 0, got {self.word_weight}")
         if self.word_gate and not self.word_weight > 0:
@@ -269,7 +277,8 @@ def co_trained_loss(weights: dict[str, float], gray_share: float = 1.0, flat_sha
     ("grounding": the prefix's localisation head; "kinds": the encoder's kind head; "gray_kinds":
     it on luminance-only copies of a `gray_share` of the rows; "colours": its colour head;
     "flat_colours": it on cell-flattened copies of a `flat_share` of the rows; "words": the
-    prefix's word-cell head; "pointing": the expert's first cross-attention head on the thing to grasp)."""
+    prefix's word-cell head; "flat_words": the word gate's colour words on those flattened copies;
+    "pointing": the expert's first cross-attention head on the thing to grasp)."""
     if not weights or any(not w > 0 for w in weights.values()):
         raise ValueError(f"co-training weights must be > 0, got {weights}")
     for name, value in (("gray_share", gray_share), ("flat_share", flat_share)):
@@ -277,7 +286,7 @@ def co_trained_loss(weights: dict[str, float], gray_share: float = 1.0, flat_sha
             raise ValueError(f"{name} must be in (0, 1], got {value}")
     heads = tuple(weights)
     share = ({"gray_share": gray_share} if "gray_kinds" in heads else {}) | (
-        {"flat_share": flat_share} if "flat_colours" in heads else {})
+        {"flat_share": flat_share} if {"flat_colours", "flat_words"} & set(heads) else {})
 
     def loss_fn(model, batch, generator):
         losses = {k: v.mean() for k, v in model(batch, generator, heads=heads, **share).items()}
@@ -421,6 +430,7 @@ def pretrain_on(cfg: PretrainConfig, data, t_data: float, t0: float) -> Path:
     weights |= {"colours": cfg.colour_weight} if colours else {}
     weights |= {"flat_colours": cfg.flat_colour_weight} if cfg.flat_colour_weight > 0 else {}
     weights |= {"words": cfg.word_weight} if words_grounded else {}
+    weights |= {"flat_words": cfg.flat_word_weight} if cfg.flat_word_weight > 0 else {}
     weights |= {"pointing": cfg.pointing_weight} if cfg.pointing_weight > 0 else {}
     loss = {"loss_fn": co_trained_loss(weights, cfg.gray_share, cfg.flat_share)} if weights else {}
     batches = DatasetBatches([data], action_repr=cfg.action_repr, horizon=model_cfg.horizon,

@@ -44,7 +44,7 @@ from delock.checkpoint import (CheckpointError, atomic_write_bytes, atomic_write
 from delock.flow import flow_matching_pair, sample_flow_time
 from delock.policy import Observation, PrefixAttention, TrainBatch
 
-CO_TRAINING_HEADS = ("grounding", "kinds", "gray_kinds", "colours", "flat_colours", "words", "pointing")  # `TinyVLA.co_training_losses`
+CO_TRAINING_HEADS = ("grounding", "kinds", "gray_kinds", "colours", "flat_colours", "words", "flat_words", "pointing")  # `TinyVLA.co_training_losses`
 VLM_LORA_PATTERN = r"prefix\.blocks\.\d+\.(attn\.(q|k|v|o)_proj|mlp\.(up|down)_proj)"
 EXPERT_LORA_PATTERN = r"expert\.blocks\.\d+\.((self_attn|cross_attn)\.(q|k|v|o)_proj|mlp\.(up|down)_proj)"
 
@@ -276,14 +276,15 @@ def grayscale(obs: Observation) -> Observation:
 
 
 def share_of_rows(batch: TrainBatch, share: float, generator: torch.Generator | None = None
-                  ) -> tuple[Observation, Mapping[str, Tensor]]:
-    """The batch's observation and object labels at a random `share` of its rows (at least one;
-    every row, undrawn, at share 1), for a loss on copies of the images."""
+                  ) -> tuple[Observation, Mapping[str, Tensor], tuple[str, ...]]:
+    """The batch's observation, object labels and prompts at a random `share` of its rows (at least
+    one; every row, undrawn, at share 1), for a loss on copies of the images."""
     if share >= 1.0:
-        return batch.obs, batch.objects
+        return batch.obs, batch.objects, tuple(batch.prompts)
     rows = batch.actions.shape[0]
     keep = torch.randperm(rows, generator=generator)[:max(1, round(share * rows))]
-    return batch.obs.rows(keep), {c: o[keep.to(o.device)] for c, o in batch.objects.items()}
+    return (batch.obs.rows(keep), {c: o[keep.to(o.device)] for c, o in batch.objects.items()},
+            tuple(batch.prompts[i] for i in keep.tolist()))
 
 
 def cell_flattened(obs: Observation, cells: int) -> Observation:
@@ -518,7 +519,9 @@ class TinyVLA(nn.Module):
         the second encoder pass over every row costs two-thirds of a step, `bench/gray_kind_loss.py`;
         "colours": its colour head; "flat_colours": that head on copies flattened to the encoder's
         cells (`cell_flattened`), on a random `flat_share` of the rows likewise; "words": the
-        prefix's word-cell head; "pointing": the expert's first cross-attention head on the thing to grasp)."""
+        prefix's word-cell head; "flat_words": with the word gate, its colour words' cell loss on
+        those same flattened copies (one encoder pass for both); "pointing": the expert's first
+        cross-attention head on the thing to grasp)."""
         unknown = set(heads) - set(CO_TRAINING_HEADS)
         if unknown:
             raise ValueError(f"unknown co-training heads {sorted(unknown)}; this model has {', '.join(CO_TRAINING_HEADS)}")
@@ -552,6 +555,15 @@ class TinyVLA(nn.Module):
             missing = [c for c in self.cfg.cameras if c not in batch.objects]
             if missing:
                 raise ValueError(f"the batch has no object labels for cameras {missing}")
+        if "flat_words" in heads:
+            if not (self.cfg.word_gate and self.cfg.colour_words):
+                raise ValueError("flat_words needs the word gate with colour words (word_gate, colour_words): "
+                                 "it trains the gate's colour words on flattened copies")
+            if batch.objects is None or any(o.shape[-1] < 4 for o in batch.objects.values()):
+                raise ValueError("the batch has no colour labels (object labels of 4 columns; data generated without them?)")
+            missing = [c for c in self.cfg.cameras if c not in batch.objects]
+            if missing:
+                raise ValueError(f"the batch has no object labels for cameras {missing}")
         if "colours" in heads or "flat_colours" in heads:
             if not self.cfg.object_colours:
                 raise ValueError("this model has no colour head (object_colours = 0)")
@@ -581,13 +593,18 @@ class TinyVLA(nn.Module):
             out["kinds"] = self.kind_loss(features, batch.objects)
         # the copies' rows are drawn after the flow pass (gray first), so its noise is the one without a share
         if "gray_kinds" in heads:
-            obs, objects = share_of_rows(batch, gray_share, generator)
+            obs, objects, _ = share_of_rows(batch, gray_share, generator)
             out["gray_kinds"] = self.kind_loss(self.encode_images(grayscale(obs)), objects)
         if "colours" in heads:
             out["colours"] = self.colour_loss(features, batch.objects)
-        if "flat_colours" in heads:
-            obs, objects = share_of_rows(batch, flat_share, generator)
-            out["flat_colours"] = self.colour_loss(self.encode_images(cell_flattened(obs, self.cfg.vision_grid)), objects)
+        if "flat_colours" in heads or "flat_words" in heads:
+            obs, objects, prompts = share_of_rows(batch, flat_share, generator)
+            flat = self.encode_images(cell_flattened(obs, self.cfg.vision_grid))
+            if "flat_colours" in heads:
+                out["flat_colours"] = self.colour_loss(flat, objects)
+            if "flat_words" in heads:
+                logits = self.gate_logits(flat.tokens, self.tokenizer(prompts)[0])
+                out["flat_words"] = self.word_cell_loss(logits, flat.mask, prompts, objects, colours_only=True)
         if "words" in heads:
             if self.cfg.word_gate:
                 logits = self.gate_logits(features.tokens, self.tokenizer(batch.prompts)[0])
@@ -613,12 +630,12 @@ class TinyVLA(nn.Module):
         return query @ tokens[:, :n_img].transpose(1, 2) / math.sqrt(self.cfg.width)
 
     def word_cell_loss(self, logits: Tensor, image_mask: Tensor, prompts: Sequence[str],
-                       objects: Mapping[str, Tensor]) -> Tensor:
+                       objects: Mapping[str, Tensor], colours_only: bool = False) -> Tensor:
         """Per-sample binary cross-entropy of word-cell `logits` (`word_cell_logits`, or with the word
         gate `gate_logits`; (B, prompt length, image tokens)) against where the word's kind or
         colour stands (`kind_targets`, `colour_targets` of the labels), mean over the image tokens
         the policy gets and over the prompt tokens that name a label class; 0 for a prompt that
-        names none."""
+        names none. `colours_only`: the colour words alone count (images that show no kind)."""
         cfg, device = self.cfg, logits.device
         g, cams = cfg.grid, cfg.cameras
         maps = []  # (B, cams·g², classes), kinds then colours
@@ -631,7 +648,7 @@ class TinyVLA(nn.Module):
         maps = torch.cat(maps, dim=-1)
         ids, text_mask = self.tokenizer(prompts)
         classes = self.prefix.word_classes[ids.to(device)]  # (B, T), numbered as `maps`' last axis
-        named = (classes >= 0) & text_mask.to(device)
+        named = (classes >= (len(cfg.kind_words) if colours_only else 0)) & text_mask.to(device)
         target = torch.gather(maps, 2, classes.clamp_min(0)[:, None, :].expand(-1, maps.shape[1], -1)).transpose(1, 2)
         bce = F.binary_cross_entropy_with_logits(logits, target, reduction="none")
         seen = image_mask[:, None, :].to(bce.dtype)
