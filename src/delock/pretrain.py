@@ -84,7 +84,7 @@ class PretrainConfig:
     gray_kind_weight: float = 0.0
     # the share of each batch's rows whose gray copies that loss sees (a random draw per step): the
     # second encoder pass over every row costs two-thirds of a step, over a quarter of them a fifth,
-    # for the same expected gradient (bench/gray_kind_loss.py)
+    # for the same expected gradient (bench/copy_losses.py)
     gray_share: float = 1.0
     # the encoder's colour loss weight, likewise (0: none, no colour head; model card "Screening
     # stage-2 changes by fine-tuning"): each image token must say which colours stand in its cell,

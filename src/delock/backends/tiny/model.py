@@ -516,7 +516,7 @@ class TinyVLA(nn.Module):
         ("grounding": the prefix's localisation regression; "kinds": the encoder's kind head;
         "gray_kinds": the same head on luminance-only copies of the images (`grayscale`), on a
         random `gray_share` of the rows only (at least one; its tensor has one loss per row drawn):
-        the second encoder pass over every row costs two-thirds of a step, `bench/gray_kind_loss.py`;
+        the second encoder pass over every row costs two-thirds of a step, `bench/copy_losses.py`;
         "colours": its colour head; "flat_colours": that head on copies flattened to the encoder's
         cells (`cell_flattened`), on a random `flat_share` of the rows likewise; "words": the
         prefix's word-cell head; "flat_words": with the word gate, its colour words' cell loss on
