@@ -6,7 +6,7 @@ kind + colour loss, forward + backward + AdamW): the luminance kind loss (`deloc
 copies of a quarter; both copies, a quarter each. The arms take turns, round by round; prints
 medians and the ratio to the step without copies.
 
-    python bench/copy_losses.py [--steps 5] [--rounds 8] [--batch 16]
+    python bench/copy_losses.py [--steps 5] [--rounds 16] [--batch 16]
 """
 
 from __future__ import annotations
@@ -60,7 +60,7 @@ def make_step(loss_of, batch: int):
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--steps", type=int, default=5, help="steps per arm per round")
-    ap.add_argument("--rounds", type=int, default=8, help="rounds over the arms (interleaved: this VM's speed drifts)")
+    ap.add_argument("--rounds", type=int, default=16, help="rounds over the arms (interleaved: this VM's speed drifts)")
     ap.add_argument("--batch", type=int, default=16)
     args = ap.parse_args()
     torch.set_num_threads(1)
