@@ -12,7 +12,8 @@ head does not call its kind is lost before any word is read: a policy that needs
 
     python experiments/heldout_perception.py --checkpoints runs/v7zr-stage2/model runs/v7zz-stage2/model --out perception.json
 
-Used by docs/model_card.md, "A deeper prefix, weight averages and a word gate".
+Used by docs/model_card.md, "A deeper prefix, weight averages and a word gate", "The luminance
+kind loss from the start" and "Colour without shape".
 """
 
 from __future__ import annotations
