@@ -563,3 +563,39 @@ def test_flat_word_loss_trains_the_gates_colour_words_alone_on_the_flattened_cop
     assert rows and all("flat_words_loss" in r for r in rows)
     recorded = json.loads((tmp_path / "w" / "model" / "metadata.json").read_text())["pretrain"]
     assert recorded["flat_word_weight"] == 2.0 and recorded["flat_share"] == 0.5
+
+
+def test_cell_colour_adds_each_cells_mean_colour_through_its_own_mlp_and_starts_as_nothing(tmp_path):
+    from delock.backends.tiny.model import cell_means
+    from delock.cli import main
+    from delock.pretrain import with_fresh_heads
+
+    torch.manual_seed(0)
+    cfg = TinyVLAConfig.preset("debug", words=WORDS, object_kinds=3)
+    assert cfg.token_merge == 1
+    plain = TinyVLA(cfg)
+    coloured = with_fresh_heads(plain, dataclasses.replace(cfg, cell_colour=True))
+    batch = _labelled_batch(cfg, {"third_person": [(0.1, 0.1, 1)], "wrist": [(0.8, 0.8, 2)]})
+    torch.testing.assert_close(coloured.encode_images(batch.obs).tokens, plain.encode_images(batch.obs).tokens)
+    torch.nn.init.normal_(coloured.vision.cell_colour[2].weight)
+    # two images whose cells have the same mean colours, their shapes within a cell different: the
+    # added term is the same, and it is the MLP of the cell means
+    k = cfg.image_size // cfg.vision_grid
+    a = torch.zeros(1, cfg.image_size, cfg.image_size, 3, dtype=torch.uint8)
+    b = a.clone()
+    a[0, :k // 2, :k, 1] = 200  # the top half of the first cell green
+    b[0, :k, :k // 2, 1] = 200  # its left half green
+    added = []
+    for img in (a, b):
+        obs = Observation({c: img for c in cfg.cameras}, torch.zeros(1, cfg.state_dim))
+        added.append(coloured.encode_images(obs).tokens - plain.encode_images(obs).tokens)
+    torch.testing.assert_close(added[0], added[1])
+    pixels = a.permute(0, 3, 1, 2).float() / 127.5 - 1.0
+    means = cell_means(pixels, cfg.vision_grid)
+    assert means.shape == (1, cfg.vision_grid ** 2, 3)
+    torch.testing.assert_close(means[0, 0], torch.tensor([-1.0, 200 / 127.5 / 2 - 0.5 - 0.5, -1.0]))
+    torch.testing.assert_close(added[0][0, :cfg.vision_grid ** 2], coloured.vision.cell_colour(means)[0])
+    main(["pretrain", "--episodes", "4", "--batch-size", "4", "--warmup-steps", "1", "--size", "debug", "--steps", "2",
+          "--cell-colour", "--out", str(tmp_path / "c")])
+    model = TinyVLA.from_pretrained(tmp_path / "c" / "model")
+    assert model.cfg.cell_colour and hasattr(model.vision, "cell_colour")

@@ -107,6 +107,9 @@ class PretrainConfig:
     # the word-cell loss then trains each word's out-of-context match, whose per-phrase product
     # marks the image tokens before the prefix
     word_gate: bool = False
+    # each encoder token also gets its cell's mean colour through its own small MLP
+    # (`TinyVLAConfig.cell_colour`; zero at first, so it can be added to a checkpoint by --init)
+    cell_colour: bool = False
     # the action expert's pointing loss weight where the demos say where the thing to grasp is in
     # each image (0: none; model card "A contrast focus, and a pointing loss"): its first
     # cross-attention head must attend there
@@ -303,10 +306,11 @@ def grounded_flow_loss(weight: float):
     return co_trained_loss({"grounding": weight})
 
 
-# The co-training heads a continued run may add or drop: config field -> parameter prefix.
+# The co-training heads (and the zero-started cell-colour MLP) a continued run may add or drop: config
+# field -> parameter prefix.
 CO_TRAINING_HEAD_FIELDS = {"object_kinds": "vision.kind_head.", "object_colours": "vision.colour_head.",
                            "kind_words": "prefix.word_cell_head.", "colour_words": "prefix.word_cell_head.",
-                           "word_gate": "prefix.word_gate."}
+                           "word_gate": "prefix.word_gate.", "cell_colour": "vision.cell_colour."}
 
 
 def with_fresh_heads(model: TinyVLA, cfg: TinyVLAConfig) -> TinyVLA:
@@ -405,7 +409,7 @@ def pretrain_on(cfg: PretrainConfig, data, t_data: float, t0: float) -> Path:
                                      object_colours=len(data.meta["object_colours"]) if colours else 0,
                                      kind_words=tuple(data.meta["object_kinds"]) if words_grounded else (),
                                      colour_words=tuple(data.meta["object_colours"]) if words_grounded else (),
-                                     word_gate=cfg.word_gate)
+                                     word_gate=cfg.word_gate, cell_colour=cfg.cell_colour)
     if cfg.init is None:
         model = TinyVLA(model_cfg)
     else:

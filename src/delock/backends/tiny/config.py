@@ -55,6 +55,11 @@ class TinyVLAConfig:
     # first) before the prefix. "red ball" then marks the cells that are red and a ball however
     # rarely the two were seen together; trained by the word-cell loss and the flow loss.
     word_gate: bool = False
+    # Cell colour: each encoder token also gets its cell's mean colour (the image averaged over the
+    # cell, as `model.cell_flattened` computes it) through a small MLP of its own, added after the
+    # encoder's blocks (its output layer zero at first, so a fresh one leaves the model's function
+    # as it was): a colour feature that no kind shapes, the same on a green ball as on a green cup.
+    cell_colour: bool = False
 
     def __post_init__(self) -> None:
         if not self.cameras:

@@ -200,6 +200,10 @@ class VisionEncoder(nn.Module):
             self.kind_head = nn.Linear(cfg.width, cfg.object_kinds)  # on the handed-on tokens; not in forward
         if cfg.object_colours:
             self.colour_head = nn.Linear(cfg.width, cfg.object_colours)  # likewise
+        if cfg.cell_colour:
+            self.cell_colour = nn.Sequential(nn.Linear(3, cfg.width), nn.SiLU(), nn.Linear(cfg.width, cfg.width))
+            nn.init.zeros_(self.cell_colour[2].weight)
+            nn.init.zeros_(self.cell_colour[2].bias)
 
     def forward(self, images: Tensor) -> Tensor:
         """(N, 3, H, W) float in [-1, 1] -> (N, (vision_grid / token_merge)², width)."""
@@ -207,6 +211,8 @@ class VisionEncoder(nn.Module):
         for block in self.blocks:
             x = block(x)
         x = self.norm(x)
+        if hasattr(self, "cell_colour"):
+            x = x + self.cell_colour(cell_means(images, self.grid))
         if self.merge_factor == 1:
             return x
         # Each m × m block of the grid -> one token: its m² tokens side by side, then projected.
@@ -285,6 +291,12 @@ def share_of_rows(batch: TrainBatch, share: float, generator: torch.Generator | 
     keep = torch.randperm(rows, generator=generator)[:max(1, round(share * rows))]
     return (batch.obs.rows(keep), {c: o[keep.to(o.device)] for c, o in batch.objects.items()},
             tuple(batch.prompts[i] for i in keep.tolist()))
+
+
+def cell_means(images: Tensor, cells: int) -> Tensor:
+    """(N, 3, H, W) -> (N, cells², 3): each of the `cells` × `cells` blocks' mean colour, row-major
+    (the encoder's token order)."""
+    return F.avg_pool2d(images, images.shape[-1] // cells).flatten(2).transpose(1, 2)
 
 
 def cell_flattened(obs: Observation, cells: int) -> Observation:
