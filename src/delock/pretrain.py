@@ -161,22 +161,23 @@ class PretrainConfig:
             raise ValueError(f"kind_weight must be >= 0, got {self.kind_weight}")
         if self.colour_weight < 0:
             raise ValueError(f"colour_weight must be >= 0, got {self.colour_weight}")
-        # the losses on copies of the images: their weight, their share of rows, the head they train
-        for copy, share, head, what in (("gray_kind_weight", "gray_share", "kind_weight", "kind head on gray"),
-                                        ("flat_colour_weight", "flat_share", "colour_weight", "colour head on flattened")):
-            weight, rows = getattr(self, copy), getattr(self, share)
+        # the losses on copies of the images: each weight and what it needs, each share and the losses that see it
+        for copy, needs, what in (("gray_kind_weight", "kind_weight", "the kind head on gray copies"),
+                                  ("flat_colour_weight", "colour_weight", "the colour head on flattened copies"),
+                                  ("flat_word_weight", "word_gate", "the gate's colour words on flattened copies")):
+            weight = getattr(self, copy)
             if weight < 0:
                 raise ValueError(f"{copy} must be >= 0, got {weight}")
-            if weight > 0 and not getattr(self, head) > 0:
-                raise ValueError(f"{copy} needs --{head.replace('_', '-')} > 0: it trains the {what} copies")
+            if weight > 0 and not getattr(self, needs):
+                flag = "--word-gate" if needs == "word_gate" else f"--{needs.replace('_', '-')} > 0"
+                raise ValueError(f"{copy} needs {flag}: it trains {what}")
+        for share, users in (("gray_share", ("gray_kind_weight",)), ("flat_share", ("flat_colour_weight", "flat_word_weight"))):
+            rows = getattr(self, share)
             if not 0.0 < rows <= 1.0:
                 raise ValueError(f"{share} must be in (0, 1], got {rows}")
-            if rows < 1.0 and not weight > 0 and not (share == "flat_share" and self.flat_word_weight > 0):
-                raise ValueError(f"{share} needs --{copy.replace('_', '-')} > 0: it is the share of rows that loss sees")
-        if self.flat_word_weight < 0:
-            raise ValueError(f"flat_word_weight must be >= 0, got {self.flat_word_weight}")
-        if self.flat_word_weight > 0 and not self.word_gate:
-            raise ValueError("flat_word_weight needs --word-gate: it trains the gate's colour words on flattened copies")
+            if rows < 1.0 and not any(getattr(self, u) > 0 for u in users):
+                flags = " or ".join(f"--{u.replace('_', '-')}" for u in users)
+                raise ValueError(f"{share} needs {flags} > 0: it is the share of rows those losses see")
         if self.word_weight < 0:
             raise ValueError(f"word_weight must be >= 0, got {self.word_weight}")
         if self.word_gate and not self.word_weight > 0:

@@ -567,17 +567,11 @@ class TinyVLA(nn.Module):
             missing = [c for c in self.cfg.cameras if c not in batch.objects]
             if missing:
                 raise ValueError(f"the batch has no object labels for cameras {missing}")
-        if "flat_words" in heads:
-            if not (self.cfg.word_gate and self.cfg.colour_words):
-                raise ValueError("flat_words needs the word gate with colour words (word_gate, colour_words): "
-                                 "it trains the gate's colour words on flattened copies")
-            if batch.objects is None or any(o.shape[-1] < 4 for o in batch.objects.values()):
-                raise ValueError("the batch has no colour labels (object labels of 4 columns; data generated without them?)")
-            missing = [c for c in self.cfg.cameras if c not in batch.objects]
-            if missing:
-                raise ValueError(f"the batch has no object labels for cameras {missing}")
-        if "colours" in heads or "flat_colours" in heads:
-            if not self.cfg.object_colours:
+        if "flat_words" in heads and not (self.cfg.word_gate and self.cfg.colour_words):
+            raise ValueError("flat_words needs the word gate with colour words (word_gate, colour_words): "
+                             "it trains the gate's colour words on flattened copies")
+        if {"colours", "flat_colours", "flat_words"} & set(heads):  # the losses that read the colour labels
+            if {"colours", "flat_colours"} & set(heads) and not self.cfg.object_colours:
                 raise ValueError("this model has no colour head (object_colours = 0)")
             if batch.objects is None or any(batch.objects[c].shape[-1] < 4 for c in self.cfg.cameras if c in batch.objects):
                 raise ValueError("the batch has no colour labels (object labels of 4 columns; data generated without them?)")
