@@ -44,13 +44,14 @@ def read_cell(model: TinyVLA, cell, trials: int, split: str, suite: SuiteConfig)
     obs = observation_from_numpy(env.reset_to(scenes))
     points = env.object_points()["third_person"]
     with torch.no_grad():
-        tokens = model.encode_images(obs).tokens
+        features = model.encode_images(obs)
+        tokens = features.tokens
         kinds = torch.sigmoid(model.vision.kind_head(tokens)).numpy()
         colours = torch.sigmoid(model.vision.colour_head(tokens)).numpy() if model.cfg.object_colours else None
         gate = None
         if model.cfg.word_gate:
             ids = model.tokenizer([s.prompt for s in scenes])[0]
-            gate = torch.sigmoid(model.gate_logits(tokens, ids)).numpy()
+            gate = torch.sigmoid(model.gate_logits(features, ids)).numpy()
             ids = ids.tolist()
     kind_p, reads, colour_p, colour_reads, colour_match, kind_match = [], [], [], [], [], []
     for i, s in enumerate(scenes):

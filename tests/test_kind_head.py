@@ -359,10 +359,10 @@ def test_word_gate_starts_as_no_gate_and_its_word_loss_trains_out_of_context_wor
     torch.testing.assert_close(plain(batch, torch.Generator().manual_seed(0)), gated(batch, torch.Generator().manual_seed(0)))
     out = gated(batch, torch.Generator().manual_seed(0), heads=("words",))
     feats = gated.encode_images(batch.obs)
-    logits = gated.gate_logits(feats.tokens, gated.tokenizer(batch.prompts)[0])
+    logits = gated.gate_logits(feats, gated.tokenizer(batch.prompts)[0])
     torch.testing.assert_close(out["words"], gated.word_cell_loss(logits, feats.mask, batch.prompts, batch.objects))
     # out of context: a word's match does not depend on the words around it
-    other = gated.gate_logits(feats.tokens, gated.tokenizer(["put blue mug on plate"] * 2)[0])
+    other = gated.gate_logits(feats, gated.tokenizer(["put blue mug on plate"] * 2)[0])
     torch.testing.assert_close(logits[0, 1], other[0, 1])  # "blue" in both
     out["words"][0].backward()
     assert gated.prefix.word_gate.query.weight.grad.abs().sum() > 0 and gated.vision.stem[0].weight.grad.abs().sum() > 0
@@ -535,7 +535,7 @@ def test_flat_word_loss_trains_the_gates_colour_words_alone_on_the_flattened_cop
     out = m(batch, torch.Generator().manual_seed(0), heads=("flat_words",))
     flat = m.encode_images(cell_flattened(batch.obs, cfg.vision_grid))
     ids = m.tokenizer(list(prompts))[0]
-    logits = m.gate_logits(flat.tokens, ids)
+    logits = m.gate_logits(flat, ids)
     # closed form for row 0: the BCE of the "blue" token's matches against where blue stands, the kind word not counted
     blue = torch.cat([colour_targets(batch.objects[c], cfg.grid, 2)[0, :, 1] for c in cfg.cameras])
     at = ids[0].tolist().index(m.tokenizer.index["blue"])
@@ -599,3 +599,72 @@ def test_cell_colour_adds_each_cells_mean_colour_through_its_own_mlp_and_starts_
           "--cell-colour", "--out", str(tmp_path / "c")])
     model = TinyVLA.from_pretrained(tmp_path / "c" / "model")
     assert model.cfg.cell_colour and hasattr(model.vision, "cell_colour")
+
+
+def test_colour_key_matches_a_colour_word_on_its_cells_pixels_alone_whatever_their_shape(tmp_path):
+    from delock.backends.tiny.model import ColourKey
+    from delock.cli import main
+    from delock.pretrain import PretrainConfig, with_fresh_heads
+
+    torch.manual_seed(0)
+    words = ("put", "green", "red", "ball", "cup", "on", "plate")
+    cfg = TinyVLAConfig.preset("debug", words=words, kind_words=("ball", "cup"), colour_words=("green", "red"),
+                               word_gate=True)
+    gated = TinyVLA(cfg)
+    keyed = with_fresh_heads(gated, dataclasses.replace(cfg, colour_key=True))
+    assert isinstance(keyed.prefix.word_gate.colour_key, ColourKey)
+    g, s = cfg.grid, cfg.image_size
+    k = s // g
+    # a random image, and the same with the first cell's 2 × 2 blocks of pixels (the key's units)
+    # shuffled: another shape of the same colours
+    a = torch.randint(0, 256, (1, s, s, 3), generator=torch.Generator().manual_seed(1), dtype=torch.uint8)
+    b = a.clone()
+    assert k % 2 == 0
+    blocks = a[0, :k, :k].reshape(k // 2, 2, k // 2, 2, 3).permute(0, 2, 1, 3, 4).reshape(-1, 2, 2, 3)
+    order = torch.tensor([3, 0, 2, 1]) if len(blocks) == 4 else torch.randperm(len(blocks))
+    b[0, :k, :k] = blocks[order].reshape(k // 2, k // 2, 2, 2, 3).permute(0, 2, 1, 3, 4).reshape(k, k, 3)
+    assert not torch.equal(a, b)
+    ids = keyed.tokenizer(["put green ball on plate"])[0]
+    logits = []
+    for img in (a, b):
+        obs = Observation({c: img for c in cfg.cameras}, torch.zeros(1, cfg.state_dim))
+        logits.append(keyed.gate_logits(keyed.encode_images(obs), ids))
+    green, ball = ids[0].tolist().index(keyed.tokenizer.index["green"]), ids[0].tolist().index(keyed.tokenizer.index["ball"])
+    # the colour word's match: the same on both shapes, in every cell and camera; the kind word's: the encoder's, not
+    torch.testing.assert_close(logits[0][0, green], logits[1][0, green])
+    assert not torch.allclose(logits[0][0, ball], logits[1][0, ball])
+    # closed form: the read-out of the pixel MLP averaged over the cell
+    pixels = a.permute(0, 3, 1, 2).float() / 127.5 - 1.0
+    key = keyed.prefix.word_gate.colour_key
+    blocks = torch.nn.functional.avg_pool2d(pixels, 2)  # each 2 × 2 block's mean colour
+    cell = key.pixel(blocks.permute(0, 2, 3, 1))[0, :k // 2, :k // 2].mean((0, 1))
+    torch.testing.assert_close(logits[0][0, green, 0], key.read(cell)[0])
+    # a kind word's row is the gate's query against the encoder's tokens, as without the key
+    feats = keyed.encode_images(Observation({c: a for c in cfg.cameras}, torch.zeros(1, cfg.state_dim)))
+    torch.testing.assert_close(logits[0][0, ball], gated.gate_logits(gated.encode_images(
+        Observation({c: a for c in cfg.cameras}, torch.zeros(1, cfg.state_dim))), ids)[0, ball])
+    # CFG's stacked features carry the key's logits; the word loss trains the key
+    assert keyed.stack_features(feats, 3).colour_logits.shape == (3, len(cfg.cameras) * g * g, 2)
+    batch = TrainBatch(Observation({c: a.expand(2, -1, -1, -1) for c in cfg.cameras}, torch.zeros(2, cfg.state_dim)),
+                       ("put green ball on plate",) * 2, torch.randn(2, cfg.horizon, cfg.action_dim),
+                       objects={c: torch.tensor([[[0.1, 0.1, 0.0, 0.0]]]).expand(2, -1, -1) for c in cfg.cameras})
+    keyed(batch, torch.Generator().manual_seed(0), heads=("words",))["words"].sum().backward()
+    assert key.read.weight.grad.abs().sum() > 0 and key.pixel[0].weight.grad.abs().sum() > 0
+    # refusals: no gate, no colour words; a key that would not split the image
+    with pytest.raises(ValueError, match="colour_key"):
+        dataclasses.replace(cfg, word_gate=False, colour_key=True)
+    with pytest.raises(ValueError, match="colour_key"):
+        dataclasses.replace(cfg, colour_words=(), colour_key=True)
+    with pytest.raises(ValueError, match="colour_key"):
+        PretrainConfig(word_weight=1.0, colour_key=True)
+    with pytest.raises(ValueError, match="split"):
+        key(pixels[..., :s - 1, :s - 1], g)
+    # the CLI: a gated checkpoint continued with the key gets a fresh one, the rest of the gate kept
+    common = ["pretrain", "--episodes", "4", "--batch-size", "4", "--warmup-steps", "1", "--size", "debug", "--steps", "2"]
+    main([*common, "--word-weight", "1", "--word-gate", "--out", str(tmp_path / "g")])
+    main([*common, "--word-weight", "1", "--word-gate", "--colour-key", "--init", str(tmp_path / "g" / "model"),
+          "--out", str(tmp_path / "k")])
+    before, after = TinyVLA.from_pretrained(tmp_path / "g" / "model"), TinyVLA.from_pretrained(tmp_path / "k" / "model")
+    assert after.cfg.colour_key and hasattr(after.prefix.word_gate, "colour_key") and not before.cfg.colour_key
+    recorded = json.loads((tmp_path / "k" / "model" / "metadata.json").read_text())["pretrain"]
+    assert recorded["colour_key"] is True

@@ -110,6 +110,9 @@ class PretrainConfig:
     # each encoder token also gets its cell's mean colour through its own small MLP
     # (`TinyVLAConfig.cell_colour`; zero at first, so it can be added to a checkpoint by --init)
     cell_colour: bool = False
+    # with --word-gate: its colour words matched on each cell's pixels alone (`TinyVLAConfig.colour_key`,
+    # a per-pixel MLP averaged over the cell), the kind words on the encoder's tokens as before
+    colour_key: bool = False
     # the action expert's pointing loss weight where the demos say where the thing to grasp is in
     # each image (0: none; model card "A contrast focus, and a pointing loss"): its first
     # cross-attention head must attend there
@@ -180,6 +183,8 @@ class PretrainConfig:
                 raise ValueError(f"{share} needs {flags} > 0: it is the share of rows those losses see")
         if self.word_weight < 0:
             raise ValueError(f"word_weight must be >= 0, got {self.word_weight}")
+        if self.colour_key and not self.word_gate:
+            raise ValueError("colour_key needs --word-gate: it is the key of the gate's colour words")
         if self.word_gate and not self.word_weight > 0:
             raise ValueError("word_gate needs --word-weight > 0: the word-cell loss is what teaches each word its cells")
         if self.pointing_weight < 0:
@@ -307,11 +312,12 @@ def grounded_flow_loss(weight: float):
     return co_trained_loss({"grounding": weight})
 
 
-# The co-training heads (and the zero-started cell-colour MLP) a continued run may add or drop: config
+# The co-training heads (and the zero-started cell-colour MLP, the gate's colour key) a continued run may add or drop: config
 # field -> parameter prefix.
 CO_TRAINING_HEAD_FIELDS = {"object_kinds": "vision.kind_head.", "object_colours": "vision.colour_head.",
                            "kind_words": "prefix.word_cell_head.", "colour_words": "prefix.word_cell_head.",
-                           "word_gate": "prefix.word_gate.", "cell_colour": "vision.cell_colour."}
+                           "word_gate": "prefix.word_gate.", "cell_colour": "vision.cell_colour.",
+                           "colour_key": "prefix.word_gate.colour_key."}
 
 
 def with_fresh_heads(model: TinyVLA, cfg: TinyVLAConfig) -> TinyVLA:
@@ -410,7 +416,8 @@ def pretrain_on(cfg: PretrainConfig, data, t_data: float, t0: float) -> Path:
                                      object_colours=len(data.meta["object_colours"]) if colours else 0,
                                      kind_words=tuple(data.meta["object_kinds"]) if words_grounded else (),
                                      colour_words=tuple(data.meta["object_colours"]) if words_grounded else (),
-                                     word_gate=cfg.word_gate, cell_colour=cfg.cell_colour)
+                                     word_gate=cfg.word_gate, cell_colour=cfg.cell_colour,
+                                     colour_key=cfg.colour_key)
     if cfg.init is None:
         model = TinyVLA(model_cfg)
     else:

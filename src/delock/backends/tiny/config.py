@@ -60,6 +60,12 @@ class TinyVLAConfig:
     # encoder's blocks (its output layer zero at first, so a fresh one leaves the model's function
     # as it was): a colour feature that no kind shapes, the same on a green ball as on a green cup.
     cell_colour: bool = False
+    # Colour key for the word gate's colour words: a colour word is matched not against the
+    # encoder's tokens but against each token's cell as its pixels alone say (a per-pixel MLP,
+    # 1 × 1 convolutions, averaged over the cell, then one logit per colour word): how much of the
+    # cell wears that colour, which no shape enters, so "green" finds a green ball as it finds a
+    # green cup. The kind words keep the encoder's tokens.
+    colour_key: bool = False
 
     def __post_init__(self) -> None:
         if not self.cameras:
@@ -84,6 +90,8 @@ class TinyVLAConfig:
             raise ValueError("kind_words/colour_words name no word of the vocabulary: the word-cell head would learn nothing")
         if self.word_gate and not (self.kind_words or self.colour_words):
             raise ValueError("word_gate needs kind_words/colour_words: the words it matches against the image")
+        if self.colour_key and not (self.word_gate and self.colour_words):
+            raise ValueError("colour_key needs the word gate with colour words (word_gate, colour_words): it is their key")
         for name in ("state_dim", "action_dim", "horizon", "max_prompt_len", "mlp_ratio", "prefix_depth", "expert_depth"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")

@@ -124,10 +124,13 @@ class WordGate(nn.Module):
 
     PHRASES = 2  # the thing acted on, and where it goes ("put red ball on blue plate")
 
-    def __init__(self, dim: int):
+    def __init__(self, dim: int, colour_key: int = 0):
+        """colour_key: the number of colour words given a `ColourKey` of their own (0: none)."""
         super().__init__()
         self.query = nn.Linear(dim, dim)
         self.phrase_embed = nn.Parameter(torch.zeros(self.PHRASES, dim))
+        if colour_key:
+            self.colour_key = ColourKey(colour_key)
 
     def marks(self, logits: Tensor, classes: Tensor, text_mask: Tensor) -> Tensor:
         """(B, image tokens, dim) to add to the image tokens: for each of the first `PHRASES` noun
@@ -144,6 +147,31 @@ class WordGate(nn.Module):
             prob = torch.exp((log_p * member[:, :, None]).sum(1)) * (member.sum(1, keepdim=True) > 0)  # (B, N)
             out = out + prob[:, :, None] * self.phrase_embed[k]
         return out
+
+
+class ColourKey(nn.Module):
+    """`TinyVLAConfig.colour_key`: each colour word's logit on each image cell from the cell's pixels
+    alone: a per-pixel MLP (one hidden layer on each pixel's RGB, so no pixel sees its neighbours
+    and no shape enters; a 2 × 2 block's mean colour stands for its four pixels), averaged over the cell (how much of it wears the colour, so an object's
+    own cell outweighs the cells it spills into), then one affine read-out per colour word. Kept
+    this small because it runs on every pixel (its cost: `bench/colour_key.py`)."""
+
+    def __init__(self, colours: int, hidden: int = 16):
+        super().__init__()
+        self.pixel = nn.Sequential(nn.Linear(3, hidden), nn.SiLU())
+        self.read = nn.Linear(hidden, colours)
+
+    def forward(self, pixels: Tensor, cells: int) -> Tensor:
+        """(N, 3, H, W) in [-1, 1] -> (N, cells², colours), cells row-major (the tokens' order)."""
+        n, _, rows, side = pixels.shape
+        if rows != side or side % cells:
+            raise ValueError(f"a {(rows, side)} image does not split into {cells} × {cells} cells")
+        k = side // cells
+        if k % 2 == 0:  # each 2 × 2 block's mean colour stands for its pixels: a quarter of the cost, as blind to shape
+            pixels, k = F.avg_pool2d(pixels, 2), k // 2
+        h = self.pixel(pixels.permute(0, 2, 3, 1))  # (N, H, W, hidden)
+        pooled = h.reshape(n, cells, k, cells, k, -1).mean((2, 4))  # (N, cells, cells, hidden)
+        return self.read(pooled.reshape(n, cells * cells, -1))
 
 
 class ExpertBlock(nn.Module):
@@ -225,6 +253,7 @@ class VisionEncoder(nn.Module):
 class ImageFeatures:
     tokens: Tensor  # (B, cameras·grid², width)
     mask: Tensor    # (B, cameras·grid²) bool, False for absent cameras
+    colour_logits: Tensor | None = None  # (B, cameras·grid², colour words): the colour key's, if the model has one
 
 
 @dataclass(frozen=True)
@@ -358,7 +387,7 @@ class TinyVLA(nn.Module):
         if cfg.grounding_dim:
             self.prefix.grounding_head = nn.Sequential(nn.Linear(w, w), nn.SiLU(), nn.Linear(w, cfg.grounding_dim))
         if cfg.word_gate:
-            self.prefix.word_gate = WordGate(w)
+            self.prefix.word_gate = WordGate(w, len(cfg.colour_words) if cfg.colour_key else 0)
         elif cfg.kind_words or cfg.colour_words:
             self.prefix.word_cell_head = nn.Linear(w, w)  # a prompt token's query against the image tokens
         if cfg.kind_words or cfg.colour_words:
@@ -409,12 +438,18 @@ class TinyVLA(nn.Module):
         else:
             mask = torch.stack([obs.image_masks[c].to(device, torch.bool) for c in self.cfg.cameras], dim=1)
             mask = mask.repeat_interleave(n_tok, dim=1)
-        return ImageFeatures(tokens, mask)
+        colour_logits = None
+        if self.cfg.colour_key:
+            colour_logits = self.prefix.word_gate.colour_key(pixels, self.cfg.grid)  # (cams·B, g², C), as tokens
+            colour_logits = colour_logits.view(len(self.cfg.cameras), batch, n_tok, -1).transpose(0, 1).reshape(
+                batch, n_tok * len(self.cfg.cameras), -1)
+        return ImageFeatures(tokens, mask, colour_logits)
 
     def stack_features(self, features: ImageFeatures, n: int) -> ImageFeatures:
         if n == 1:
             return features
-        return ImageFeatures(features.tokens.repeat(n, 1, 1), features.mask.repeat(n, 1))
+        colour = None if features.colour_logits is None else features.colour_logits.repeat(n, 1, 1)
+        return ImageFeatures(features.tokens.repeat(n, 1, 1), features.mask.repeat(n, 1), colour)
 
     def prefix_tokens(self, features: ImageFeatures, prompts: Sequence[str], state: Tensor,
                       return_layer: int | None = None) -> tuple[Tensor, Tensor, Tensor | None]:
@@ -428,7 +463,7 @@ class TinyVLA(nn.Module):
         n_cam = len(self.cfg.cameras)
         img = features.tokens.view(batch, n_cam, -1, self.cfg.width) + self.prefix.camera_embed[None, :, None, :]
         if self.cfg.word_gate:
-            mark = self.prefix.word_gate.marks(self.gate_logits(features.tokens, ids), self.prefix.word_classes[ids], text_mask)
+            mark = self.prefix.word_gate.marks(self.gate_logits(features, ids), self.prefix.word_classes[ids], text_mask)
             img = img + mark.view(batch, n_cam, -1, self.cfg.width)
         text = self.prefix.token_embed(ids) + self.prefix.text_pos
         state_tok = self.prefix.state_proj(state.to(device, torch.float32))[:, None, :]
@@ -609,21 +644,32 @@ class TinyVLA(nn.Module):
             if "flat_colours" in heads:
                 out["flat_colours"] = self.colour_loss(flat, objects)
             if "flat_words" in heads:
-                logits = self.gate_logits(flat.tokens, self.tokenizer(prompts)[0])
+                logits = self.gate_logits(flat, self.tokenizer(prompts)[0])
                 out["flat_words"] = self.word_cell_loss(logits, flat.mask, prompts, objects, colours_only=True)
         if "words" in heads:
             if self.cfg.word_gate:
-                logits = self.gate_logits(features.tokens, self.tokenizer(batch.prompts)[0])
+                logits = self.gate_logits(features, self.tokenizer(batch.prompts)[0])
             else:
                 logits = self.word_cell_logits(tokens)
             out["words"] = self.word_cell_loss(logits, features.mask, batch.prompts, batch.objects)
         return out
 
-    def gate_logits(self, image_tokens: Tensor, ids: Tensor) -> Tensor:
+    def gate_logits(self, features: ImageFeatures, ids: Tensor) -> Tensor:
         """(B, prompt length, image tokens): each prompt token's own embedding (no context), through
-        the word gate's query, against the encoder's image tokens, scaled by 1/√width."""
-        query = self.prefix.word_gate.query(self.prefix.token_embed(ids.to(image_tokens.device)))
-        return query @ image_tokens.transpose(1, 2) / math.sqrt(self.cfg.width)
+        the word gate's query, against the encoder's image tokens, scaled by 1/√width; with a colour
+        key, a colour word's row is instead its colour's logits from the pixels (`ColourKey`)."""
+        tokens = features.tokens
+        ids = ids.to(tokens.device)
+        query = self.prefix.word_gate.query(self.prefix.token_embed(ids))
+        logits = query @ tokens.transpose(1, 2) / math.sqrt(self.cfg.width)
+        if self.cfg.colour_key:
+            if features.colour_logits is None:
+                raise ValueError("this model has a colour key: its image features must carry colour_logits (encode_images)")
+            colour = self.prefix.word_classes[ids] - len(self.cfg.kind_words)  # (B, T): colour word index, < 0: none
+            keyed = torch.gather(features.colour_logits.transpose(1, 2), 1,
+                                 colour.clamp_min(0)[:, :, None].expand(-1, -1, tokens.shape[1]))
+            logits = torch.where((colour >= 0)[:, :, None], keyed, logits)
+        return logits
 
     def word_cell_logits(self, tokens: Tensor) -> Tensor:
         """(B, prompt length, image tokens): each prompt token's word-cell query against every image
