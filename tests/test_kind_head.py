@@ -637,8 +637,8 @@ def test_colour_key_matches_a_colour_word_on_its_cells_pixels_alone_whatever_the
     pixels = a.permute(0, 3, 1, 2).float() / 127.5 - 1.0
     key = keyed.prefix.word_gate.colour_key
     blocks = torch.nn.functional.avg_pool2d(pixels, 2)  # each 2 × 2 block's mean colour
-    cell = key.pixel(blocks.permute(0, 2, 3, 1))[0, :k // 2, :k // 2].mean((0, 1))
-    torch.testing.assert_close(logits[0][0, green, 0], key.read(cell)[0])
+    per_block = key.read(key.pixel(blocks.permute(0, 2, 3, 1)))[0, :k // 2, :k // 2, 0]  # "green", the first colour word
+    torch.testing.assert_close(logits[0][0, green, 0], per_block.max())
     # a kind word's row is the gate's query against the encoder's tokens, as without the key
     feats = keyed.encode_images(Observation({c: a for c in cfg.cameras}, torch.zeros(1, cfg.state_dim)))
     torch.testing.assert_close(logits[0][0, ball], gated.gate_logits(gated.encode_images(
@@ -648,7 +648,16 @@ def test_colour_key_matches_a_colour_word_on_its_cells_pixels_alone_whatever_the
     batch = TrainBatch(Observation({c: a.expand(2, -1, -1, -1) for c in cfg.cameras}, torch.zeros(2, cfg.state_dim)),
                        ("put green ball on plate",) * 2, torch.randn(2, cfg.horizon, cfg.action_dim),
                        objects={c: torch.tensor([[[0.1, 0.1, 0.0, 0.0]]]).expand(2, -1, -1) for c in cfg.cameras})
-    keyed(batch, torch.Generator().manual_seed(0), heads=("words",))["words"].sum().backward()
+    out = keyed(batch, torch.Generator().manual_seed(0), heads=("words",))["words"]
+    # the colour word's cross-entropy on the cells that hold an object (here one per camera), the kind word's on all
+    bce = torch.nn.functional.binary_cross_entropy_with_logits
+    occupied = torch.zeros(len(cfg.cameras) * g * g)
+    occupied[[0, g * g]] = 1.0
+    row = keyed.gate_logits(keyed.encode_images(batch.obs), keyed.tokenizer(batch.prompts)[0])[0]
+    colour_loss = bce(row[green, occupied > 0], torch.ones(2))  # both green and a ball (label kind 0, colour 0)
+    kind_loss = bce(row[ball], occupied)
+    torch.testing.assert_close(out[0], (colour_loss + kind_loss) / 2)
+    out.sum().backward()
     assert key.read.weight.grad.abs().sum() > 0 and key.pixel[0].weight.grad.abs().sum() > 0
     # refusals: no gate, no colour words; a key that would not split the image
     with pytest.raises(ValueError, match="colour_key"):

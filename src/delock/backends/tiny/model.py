@@ -152,9 +152,11 @@ class WordGate(nn.Module):
 class ColourKey(nn.Module):
     """`TinyVLAConfig.colour_key`: each colour word's logit on each image cell from the cell's pixels
     alone: a per-pixel MLP (one hidden layer on each pixel's RGB, so no pixel sees its neighbours
-    and no shape enters; a 2 × 2 block's mean colour stands for its four pixels), averaged over the cell (how much of it wears the colour, so an object's
-    own cell outweighs the cells it spills into), then one affine read-out per colour word. Kept
-    this small because it runs on every pixel (its cost: `bench/colour_key.py`)."""
+    and no shape enters; a 2 × 2 block's mean colour stands for its four pixels) gives each block
+    a logit per colour word, and a cell's is its blocks' largest: whether some part of the cell
+    wears the colour, however small the part (a mean over the cell would dilute an object's few
+    blocks among the table's). Where in the cell, and which thing, is the kind word's to say.
+    Kept this small because it runs on every pixel (its cost: `bench/colour_key.py`)."""
 
     def __init__(self, colours: int, hidden: int = 16):
         super().__init__()
@@ -169,9 +171,9 @@ class ColourKey(nn.Module):
         k = side // cells
         if k % 2 == 0:  # each 2 × 2 block's mean colour stands for its pixels: a quarter of the cost, as blind to shape
             pixels, k = F.avg_pool2d(pixels, 2), k // 2
-        h = self.pixel(pixels.permute(0, 2, 3, 1))  # (N, H, W, hidden)
-        pooled = h.reshape(n, cells, k, cells, k, -1).mean((2, 4))  # (N, cells, cells, hidden)
-        return self.read(pooled.reshape(n, cells * cells, -1))
+        logits = self.read(self.pixel(pixels.permute(0, 2, 3, 1)))  # (N, H, W, colours)
+        cell = logits.reshape(n, cells, k, cells, k, -1).amax((2, 4))  # (N, cells, cells, colours)
+        return cell.reshape(n, cells * cells, -1)
 
 
 class ExpertBlock(nn.Module):
@@ -277,6 +279,16 @@ def colour_targets(points: Tensor, grid: int, colours: int) -> Tensor:
     if points.shape[-1] < 4:
         raise ValueError("colour targets need object points with a colour column (row, col, kind, colour)")
     return _cell_targets(points, grid, colours, 3, "colour", uncoloured=True)
+
+
+def occupied_cells(points: Tensor, grid: int) -> Tensor:
+    """(B, M, ≥ 2) object points (row, col as fractions; NaN rows: no object) -> (B, grid²) of 0/1:
+    the cells that hold some object's centre, whatever its kind or colour."""
+    seen = ~torch.isnan(points[..., :2]).any(-1)
+    safe = points[..., :2].nan_to_num(0.0)
+    cell = (safe[..., 0] * grid).floor().long().clamp(0, grid - 1) * grid + (safe[..., 1] * grid).floor().long().clamp(0, grid - 1)
+    out = torch.zeros(points.shape[0], grid * grid, dtype=torch.float32, device=points.device)
+    return out.scatter_add_(1, cell, seen.to(torch.float32)).clamp_max_(1.0)
 
 
 def _cell_targets(points: Tensor, grid: int, classes: int, column: int, what: str, uncoloured: bool = False) -> Tensor:
@@ -687,7 +699,10 @@ class TinyVLA(nn.Module):
         gate `gate_logits`; (B, prompt length, image tokens)) against where the word's kind or
         colour stands (`kind_targets`, `colour_targets` of the labels), mean over the image tokens
         the policy gets and over the prompt tokens that name a label class; 0 for a prompt that
-        names none. `colours_only`: the colour words alone count (images that show no kind)."""
+        names none. `colours_only`: the colour words alone count (images that show no kind). With a
+        colour key, a colour word's cross-entropy counts only the cells that hold some object's
+        centre (`occupied_cells`): the key tells colours, not things, so a same-coloured plate or
+        an object's edge in the next cell is not held against it; which thing is the kind word's."""
         cfg, device = self.cfg, logits.device
         g, cams = cfg.grid, cfg.cameras
         maps = []  # (B, cams·g², classes), kinds then colours
@@ -703,7 +718,11 @@ class TinyVLA(nn.Module):
         named = (classes >= (len(cfg.kind_words) if colours_only else 0)) & text_mask.to(device)
         target = torch.gather(maps, 2, classes.clamp_min(0)[:, None, :].expand(-1, maps.shape[1], -1)).transpose(1, 2)
         bce = F.binary_cross_entropy_with_logits(logits, target, reduction="none")
-        seen = image_mask[:, None, :].to(bce.dtype)
+        seen = image_mask[:, None, :].to(bce.dtype).expand_as(bce)
+        if cfg.colour_key:
+            occupied = torch.cat([occupied_cells(objects[c].to(device, torch.float32), g) for c in cams], dim=1)
+            colour_rows = (classes >= len(cfg.kind_words))[:, :, None]
+            seen = torch.where(colour_rows, seen * occupied[:, None, :], seen)
         per_word = (bce * seen).sum(-1) / seen.sum(-1).clamp_min(1.0)
         return (per_word * named).sum(1) / named.sum(1).clamp_min(1)
 
