@@ -13,7 +13,7 @@ head does not call its kind is lost before any word is read: a policy that needs
     python experiments/heldout_perception.py --checkpoints runs/v7zr-stage2/model runs/v7zz-stage2/model --out perception.json
 
 Used by docs/model_card.md, "A deeper prefix, weight averages and a word gate", "The luminance
-kind loss from the start" and "Colour without shape".
+kind loss from the start", "Colour without shape" and "Colour by construction".
 """
 
 from __future__ import annotations
