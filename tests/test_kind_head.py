@@ -677,3 +677,39 @@ def test_colour_key_matches_a_colour_word_on_its_cells_pixels_alone_whatever_the
     assert after.cfg.colour_key and hasattr(after.prefix.word_gate, "colour_key") and not before.cfg.colour_key
     recorded = json.loads((tmp_path / "k" / "model" / "metadata.json").read_text())["pretrain"]
     assert recorded["colour_key"] is True
+
+
+def test_colours_by_gate_lets_a_colour_word_reach_the_prefix_through_the_gates_marks_only(tmp_path):
+    from delock.cli import main
+    from delock.pretrain import PretrainConfig
+
+    torch.manual_seed(0)
+    words = ("put", "green", "red", "ball", "cup", "on", "plate")
+    cfg = TinyVLAConfig.preset("debug", words=words, kind_words=("ball", "cup"), colour_words=("green", "red"),
+                               word_gate=True, colour_key=True)
+    s = cfg.image_size
+    obs = Observation({c: torch.randint(0, 256, (1, s, s, 3), dtype=torch.uint8) for c in cfg.cameras}, torch.zeros(1, 3))
+
+    def prefix(model, prompt):
+        return model.prefix_tokens(model.encode_images(obs), [prompt], obs.state)[0]
+
+    hidden = TinyVLA(dataclasses.replace(cfg, colours_by_gate=True))
+    shown = TinyVLA(cfg)
+    shown.load_state_dict({k: v for k, v in hidden.state_dict().items() if "a_colour" not in k})
+    # a fresh gate marks nothing: with the colours hidden, "green" and "red" give the prefix the same input
+    torch.testing.assert_close(prefix(hidden, "put green ball on plate"), prefix(hidden, "put red ball on plate"))
+    assert not torch.allclose(prefix(shown, "put green ball on plate"), prefix(shown, "put red ball on plate"))
+    # a kind word still reaches it as a word
+    assert not torch.allclose(prefix(hidden, "put green ball on plate"), prefix(hidden, "put green cup on plate"))
+    # once the gate marks, the colour word counts, through the marks
+    with torch.no_grad():
+        hidden.prefix.word_gate.phrase_embed.normal_()
+    assert not torch.allclose(prefix(hidden, "put green ball on plate"), prefix(hidden, "put red ball on plate"))
+    with pytest.raises(ValueError, match="colours_by_gate"):
+        dataclasses.replace(cfg, word_gate=False, colour_key=False, colours_by_gate=True)
+    with pytest.raises(ValueError, match="colours_by_gate"):
+        PretrainConfig(word_weight=1.0, colours_by_gate=True)
+    main(["pretrain", "--episodes", "4", "--batch-size", "4", "--warmup-steps", "1", "--size", "debug", "--steps", "2",
+          "--word-weight", "1", "--word-gate", "--colour-key", "--colours-by-gate", "--out", str(tmp_path / "h")])
+    model = TinyVLA.from_pretrained(tmp_path / "h" / "model")
+    assert model.cfg.colours_by_gate and hasattr(model.prefix.word_gate, "a_colour")

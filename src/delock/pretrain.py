@@ -113,6 +113,9 @@ class PretrainConfig:
     # with --word-gate: its colour words matched on each cell's pixels alone (`TinyVLAConfig.colour_key`,
     # a per-pixel MLP averaged over the cell), the kind words on the encoder's tokens as before
     colour_key: bool = False
+    # with --word-gate: the prefix's text has one "a colour" embedding for every colour word, so the
+    # colours reach the policy as the gate's marks only (`TinyVLAConfig.colours_by_gate`)
+    colours_by_gate: bool = False
     # the action expert's pointing loss weight where the demos say where the thing to grasp is in
     # each image (0: none; model card "A contrast focus, and a pointing loss"): its first
     # cross-attention head must attend there
@@ -183,8 +186,9 @@ class PretrainConfig:
                 raise ValueError(f"{share} needs {flags} > 0: it is the share of rows those losses see")
         if self.word_weight < 0:
             raise ValueError(f"word_weight must be >= 0, got {self.word_weight}")
-        if self.colour_key and not self.word_gate:
-            raise ValueError("colour_key needs --word-gate: it is the key of the gate's colour words")
+        for flag in ("colour_key", "colours_by_gate"):
+            if getattr(self, flag) and not self.word_gate:
+                raise ValueError(f"{flag} needs --word-gate: it changes how the gate's colour words are read")
         if self.word_gate and not self.word_weight > 0:
             raise ValueError("word_gate needs --word-weight > 0: the word-cell loss is what teaches each word its cells")
         if self.pointing_weight < 0:
@@ -317,7 +321,7 @@ def grounded_flow_loss(weight: float):
 CO_TRAINING_HEAD_FIELDS = {"object_kinds": "vision.kind_head.", "object_colours": "vision.colour_head.",
                            "kind_words": "prefix.word_cell_head.", "colour_words": "prefix.word_cell_head.",
                            "word_gate": "prefix.word_gate.", "cell_colour": "vision.cell_colour.",
-                           "colour_key": "prefix.word_gate.colour_key."}
+                           "colour_key": "prefix.word_gate.colour_key.", "colours_by_gate": "prefix.word_gate.a_colour"}
 
 
 def with_fresh_heads(model: TinyVLA, cfg: TinyVLAConfig) -> TinyVLA:
@@ -417,7 +421,7 @@ def pretrain_on(cfg: PretrainConfig, data, t_data: float, t0: float) -> Path:
                                      kind_words=tuple(data.meta["object_kinds"]) if words_grounded else (),
                                      colour_words=tuple(data.meta["object_colours"]) if words_grounded else (),
                                      word_gate=cfg.word_gate, cell_colour=cfg.cell_colour,
-                                     colour_key=cfg.colour_key)
+                                     colour_key=cfg.colour_key, colours_by_gate=cfg.colours_by_gate)
     if cfg.init is None:
         model = TinyVLA(model_cfg)
     else:

@@ -66,6 +66,11 @@ class TinyVLAConfig:
     # cell wears that colour, which no shape enters, so "green" finds a green ball as it finds a
     # green cup. The kind words keep the encoder's tokens.
     colour_key: bool = False
+    # Colour words through the gate only: in the prefix's text every colour word is replaced by one
+    # learned "a colour" embedding, so which colour is meant reaches the policy only as the gate's
+    # marks (with the colour key: from the pixels), never as a word the prefix could bind to the
+    # kinds it saw that colour on.
+    colours_by_gate: bool = False
 
     def __post_init__(self) -> None:
         if not self.cameras:
@@ -92,6 +97,9 @@ class TinyVLAConfig:
             raise ValueError("word_gate needs kind_words/colour_words: the words it matches against the image")
         if self.colour_key and not (self.word_gate and self.colour_words):
             raise ValueError("colour_key needs the word gate with colour words (word_gate, colour_words): it is their key")
+        if self.colours_by_gate and not (self.word_gate and self.colour_words):
+            raise ValueError("colours_by_gate needs the word gate with colour words (word_gate, colour_words): "
+                             "the gate is then the colour words' only way in")
         for name in ("state_dim", "action_dim", "horizon", "max_prompt_len", "mlp_ratio", "prefix_depth", "expert_depth"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")

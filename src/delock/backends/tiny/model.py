@@ -124,13 +124,17 @@ class WordGate(nn.Module):
 
     PHRASES = 2  # the thing acted on, and where it goes ("put red ball on blue plate")
 
-    def __init__(self, dim: int, colour_key: int = 0):
-        """colour_key: the number of colour words given a `ColourKey` of their own (0: none)."""
+    def __init__(self, dim: int, colour_key: int = 0, hide_colours: bool = False):
+        """colour_key: the number of colour words given a `ColourKey` of their own (0: none);
+        hide_colours: the one embedding that stands for every colour word in the prefix's text
+        (`TinyVLAConfig.colours_by_gate`)."""
         super().__init__()
         self.query = nn.Linear(dim, dim)
         self.phrase_embed = nn.Parameter(torch.zeros(self.PHRASES, dim))
         if colour_key:
             self.colour_key = ColourKey(colour_key)
+        if hide_colours:
+            self.a_colour = nn.Parameter(torch.randn(dim) * 0.02)
 
     def marks(self, logits: Tensor, classes: Tensor, text_mask: Tensor) -> Tensor:
         """(B, image tokens, dim) to add to the image tokens: for each of the first `PHRASES` noun
@@ -399,7 +403,7 @@ class TinyVLA(nn.Module):
         if cfg.grounding_dim:
             self.prefix.grounding_head = nn.Sequential(nn.Linear(w, w), nn.SiLU(), nn.Linear(w, cfg.grounding_dim))
         if cfg.word_gate:
-            self.prefix.word_gate = WordGate(w, len(cfg.colour_words) if cfg.colour_key else 0)
+            self.prefix.word_gate = WordGate(w, len(cfg.colour_words) if cfg.colour_key else 0, cfg.colours_by_gate)
         elif cfg.kind_words or cfg.colour_words:
             self.prefix.word_cell_head = nn.Linear(w, w)  # a prompt token's query against the image tokens
         if cfg.kind_words or cfg.colour_words:
@@ -477,7 +481,11 @@ class TinyVLA(nn.Module):
         if self.cfg.word_gate:
             mark = self.prefix.word_gate.marks(self.gate_logits(features, ids), self.prefix.word_classes[ids], text_mask)
             img = img + mark.view(batch, n_cam, -1, self.cfg.width)
-        text = self.prefix.token_embed(ids) + self.prefix.text_pos
+        text = self.prefix.token_embed(ids)
+        if self.cfg.colours_by_gate:  # the colour words reach the prefix as the gate's marks only
+            colour = (self.prefix.word_classes[ids] >= len(self.cfg.kind_words))[:, :, None]
+            text = torch.where(colour, self.prefix.word_gate.a_colour.to(text.dtype), text)
+        text = text + self.prefix.text_pos
         state_tok = self.prefix.state_proj(state.to(device, torch.float32))[:, None, :]
         x = torch.cat([img.reshape(batch, -1, self.cfg.width), state_tok, text], dim=1)
         mask = torch.cat([features.mask, torch.ones(batch, 1, dtype=torch.bool, device=device), text_mask], dim=1)
