@@ -111,7 +111,7 @@ class PretrainConfig:
     # (`TinyVLAConfig.cell_colour`; zero at first, so it can be added to a checkpoint by --init)
     cell_colour: bool = False
     # with --word-gate: its colour words matched on each cell's pixels alone (`TinyVLAConfig.colour_key`,
-    # a per-pixel MLP averaged over the cell), the kind words on the encoder's tokens as before
+    # a per-pixel MLP, a cell its blocks' largest logit), the kind words on the encoder's tokens as before
     colour_key: bool = False
     # with --word-gate: the prefix's text has one "a colour" embedding for every colour word, so the
     # colours reach the policy as the gate's marks only (`TinyVLAConfig.colours_by_gate`)
@@ -316,7 +316,8 @@ def grounded_flow_loss(weight: float):
     return co_trained_loss({"grounding": weight})
 
 
-# The co-training heads (and the zero-started cell-colour MLP, the gate's colour key) a continued run may add or drop: config
+# The co-training heads (and the zero-started cell-colour MLP, the gate's colour key and "a colour"
+# embedding) a continued run may add or drop: config
 # field -> parameter prefix.
 CO_TRAINING_HEAD_FIELDS = {"object_kinds": "vision.kind_head.", "object_colours": "vision.colour_head.",
                            "kind_words": "prefix.word_cell_head.", "colour_words": "prefix.word_cell_head.",

@@ -61,10 +61,10 @@ class TinyVLAConfig:
     # as it was): a colour feature that no kind shapes, the same on a green ball as on a green cup.
     cell_colour: bool = False
     # Colour key for the word gate's colour words: a colour word is matched not against the
-    # encoder's tokens but against each token's cell as its pixels alone say (a per-pixel MLP,
-    # 1 × 1 convolutions, averaged over the cell, then one logit per colour word): how much of the
-    # cell wears that colour, which no shape enters, so "green" finds a green ball as it finds a
-    # green cup. The kind words keep the encoder's tokens.
+    # encoder's tokens but against each token's cell as its pixels alone say (a per-pixel MLP
+    # gives each 2 × 2 block a logit per colour word; a cell's is its blocks' largest): whether
+    # some part of the cell wears that colour, which no shape enters, so "green" finds a green
+    # ball as it finds a green cup. The kind words keep the encoder's tokens.
     colour_key: bool = False
     # Colour words through the gate only: in the prefix's text every colour word is replaced by one
     # learned "a colour" embedding, so which colour is meant reaches the policy only as the gate's
