@@ -317,8 +317,7 @@ def grounded_flow_loss(weight: float):
 
 
 # The co-training heads (and the zero-started cell-colour MLP, the gate's colour key and "a colour"
-# embedding) a continued run may add or drop: config
-# field -> parameter prefix.
+# embedding) a continued run may add or drop: config field -> parameter prefix.
 CO_TRAINING_HEAD_FIELDS = {"object_kinds": "vision.kind_head.", "object_colours": "vision.colour_head.",
                            "kind_words": "prefix.word_cell_head.", "colour_words": "prefix.word_cell_head.",
                            "word_gate": "prefix.word_gate.", "cell_colour": "vision.cell_colour.",
