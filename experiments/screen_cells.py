@@ -9,7 +9,8 @@ colour with kind so far has cost), and the cells whose mean rate over the given 
 kind, how often the prefix's grounding head points nearer the target than any other object on the
 first frame (`grounding_cells.nearer_target`: whether the words are read, before any acting). It
 prints one table row per group and writes
-the per-cell successes as JSON, so that two candidates read this way can be set side by side.
+the per-cell successes (and what each cell's trials acted on) as JSON, so that two candidates read
+this way can be set side by side.
 
     python experiments/screen_cells.py --checkpoint runs/x/model --weak docs/results/generalize-v7zr-val100/generalize.json \\
         --split validation --trials 100 --out runs/x-screen.json
@@ -112,7 +113,8 @@ def main() -> None:
                                      "crowd_lookalike": [crowd_ok, crowd_n],
                                      "crowd_lookalike_head": [head_ok, crowd_n] if grounded else None,
                                      "crowd_plain_head": [plain_head_ok, plain_n] if grounded else None,
-                                     "successes": {n: r.successes for n, r in results.items()}})
+                                     "successes": {n: r.successes for n, r in results.items()},
+                                     "acted_on": {n: r.acted_on for n, r in results.items()}})
 
 
 if __name__ == "__main__":
