@@ -15,7 +15,7 @@ without regard to the look-alike shows both near 0 with like spreads.
 
 `--below` takes the report's cells under its bar and as many control cells that scored 30 of 30
 in it (the first ones in the report's order), so both are read with the same checkpoint.
-Used by docs/model_card.md, "Look-alikes".
+Used by docs/model_card.md, "Look-alikes" and "Colour by construction".
 """
 
 from __future__ import annotations
