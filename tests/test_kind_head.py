@@ -713,3 +713,37 @@ def test_colours_by_gate_lets_a_colour_word_reach_the_prefix_through_the_gates_m
           "--word-weight", "1", "--word-gate", "--colour-key", "--colours-by-gate", "--out", str(tmp_path / "h")])
     model = TinyVLA.from_pretrained(tmp_path / "h" / "model")
     assert model.cfg.colours_by_gate and hasattr(model.prefix.word_gate, "a_colour")
+
+
+def test_colour_reference_gives_the_key_each_images_mean_colour_and_no_shape(tmp_path):
+    from delock.cli import main
+    from delock.pretrain import PretrainConfig
+
+    torch.manual_seed(0)
+    words = ("put", "green", "red", "ball", "cup", "on", "plate")
+    cfg = TinyVLAConfig.preset("debug", words=words, kind_words=("ball", "cup"), colour_words=("green", "red"),
+                               word_gate=True, colour_key=True, colour_reference=True)
+    key = TinyVLA(cfg).prefix.word_gate.colour_key
+    g, s = cfg.grid, cfg.image_size
+    a = torch.rand(1, 3, s, s) * 2 - 1
+    # the same first cell under another light elsewhere: its logits move, though its own pixels did not
+    b = a.clone()
+    b[..., s // 2:, :] = (b[..., s // 2:, :] * 0.5 + 0.3).clamp(-1, 1)
+    assert not torch.allclose(key(a, g)[0, 0], key(b, g)[0, 0])
+    # closed form: the largest over the cell's 2 × 2 blocks of the MLP of (block colour, image mean colour)
+    blocks = torch.nn.functional.avg_pool2d(a, 2).permute(0, 2, 3, 1)
+    k = s // g // 2
+    x = torch.cat([blocks, a.mean((2, 3))[:, None, None, :].expand_as(blocks)], -1)
+    torch.testing.assert_close(key(a, g)[0, 0], key.read(key.pixel(x))[0, :k, :k].amax((0, 1)))
+    # shuffling the image's 2 × 2 blocks keeps the mean: a cell's logits see no shape
+    c = a.clone()
+    c[..., :2, :2], c[..., 2:4, :2] = a[..., 2:4, :2], a[..., :2, :2]
+    torch.testing.assert_close(key(a, g)[0, 0], key(c, g)[0, 0])
+    with pytest.raises(ValueError, match="colour_reference"):
+        dataclasses.replace(cfg, colour_key=False, colours_by_gate=False, colour_reference=True)
+    with pytest.raises(ValueError, match="colour_reference"):
+        PretrainConfig(word_weight=1.0, word_gate=True, colour_reference=True)
+    main(["pretrain", "--episodes", "4", "--batch-size", "4", "--warmup-steps", "1", "--size", "debug", "--steps", "2",
+          "--word-weight", "1", "--word-gate", "--colour-key", "--colour-reference", "--out", str(tmp_path / "r")])
+    model = TinyVLA.from_pretrained(tmp_path / "r" / "model")
+    assert model.cfg.colour_reference and model.prefix.word_gate.colour_key.pixel[0].in_features == 6

@@ -116,6 +116,9 @@ class PretrainConfig:
     # with --word-gate: the prefix's text has one "a colour" embedding for every colour word, so the
     # colours reach the policy as the gate's marks only (`TinyVLAConfig.colours_by_gate`)
     colours_by_gate: bool = False
+    # with --colour-key: the key also sees each image's mean colour, a reference for the light
+    # (`TinyVLAConfig.colour_reference`)
+    colour_reference: bool = False
     # the action expert's pointing loss weight where the demos say where the thing to grasp is in
     # each image (0: none; model card "A contrast focus, and a pointing loss"): its first
     # cross-attention head must attend there
@@ -189,6 +192,8 @@ class PretrainConfig:
         for flag in ("colour_key", "colours_by_gate"):
             if getattr(self, flag) and not self.word_gate:
                 raise ValueError(f"{flag} needs --word-gate: it changes how the gate's colour words are read")
+        if self.colour_reference and not self.colour_key:
+            raise ValueError("colour_reference needs --colour-key: it is the key's reference")
         if self.word_gate and not self.word_weight > 0:
             raise ValueError("word_gate needs --word-weight > 0: the word-cell loss is what teaches each word its cells")
         if self.pointing_weight < 0:
@@ -321,7 +326,8 @@ def grounded_flow_loss(weight: float):
 CO_TRAINING_HEAD_FIELDS = {"object_kinds": "vision.kind_head.", "object_colours": "vision.colour_head.",
                            "kind_words": "prefix.word_cell_head.", "colour_words": "prefix.word_cell_head.",
                            "word_gate": "prefix.word_gate.", "cell_colour": "vision.cell_colour.",
-                           "colour_key": "prefix.word_gate.colour_key.", "colours_by_gate": "prefix.word_gate.a_colour"}
+                           "colour_key": "prefix.word_gate.colour_key.", "colours_by_gate": "prefix.word_gate.a_colour",
+                           "colour_reference": "prefix.word_gate.colour_key."}
 
 
 def with_fresh_heads(model: TinyVLA, cfg: TinyVLAConfig) -> TinyVLA:
@@ -421,7 +427,8 @@ def pretrain_on(cfg: PretrainConfig, data, t_data: float, t0: float) -> Path:
                                      kind_words=tuple(data.meta["object_kinds"]) if words_grounded else (),
                                      colour_words=tuple(data.meta["object_colours"]) if words_grounded else (),
                                      word_gate=cfg.word_gate, cell_colour=cfg.cell_colour,
-                                     colour_key=cfg.colour_key, colours_by_gate=cfg.colours_by_gate)
+                                     colour_key=cfg.colour_key, colours_by_gate=cfg.colours_by_gate,
+                                     colour_reference=cfg.colour_reference)
     if cfg.init is None:
         model = TinyVLA(model_cfg)
     else:

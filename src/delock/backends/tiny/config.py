@@ -71,6 +71,10 @@ class TinyVLAConfig:
     # marks (with the colour key: from the pixels), never as a word the prefix could bind to the
     # kinds it saw that colour on.
     colours_by_gate: bool = False
+    # The colour key also sees each image's mean colour (mostly the table, under the set-up's light
+    # and tint): a colour told against the scene's light, as a pixel alone cannot (orange under a
+    # green-gained tint is yellow's RGB). Still no shape: one reference per image.
+    colour_reference: bool = False
 
     def __post_init__(self) -> None:
         if not self.cameras:
@@ -97,6 +101,8 @@ class TinyVLAConfig:
             raise ValueError("word_gate needs kind_words/colour_words: the words it matches against the image")
         if self.colour_key and not (self.word_gate and self.colour_words):
             raise ValueError("colour_key needs the word gate with colour words (word_gate, colour_words): it is their key")
+        if self.colour_reference and not self.colour_key:
+            raise ValueError("colour_reference needs colour_key: it is the key's reference")
         if self.colours_by_gate and not (self.word_gate and self.colour_words):
             raise ValueError("colours_by_gate needs the word gate with colour words (word_gate, colour_words): "
                              "the gate is then the colour words' only way in")

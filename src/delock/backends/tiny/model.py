@@ -124,15 +124,15 @@ class WordGate(nn.Module):
 
     PHRASES = 2  # the thing acted on, and where it goes ("put red ball on blue plate")
 
-    def __init__(self, dim: int, colour_key: int = 0, hide_colours: bool = False):
+    def __init__(self, dim: int, colour_key: int = 0, hide_colours: bool = False, colour_reference: bool = False):
         """colour_key: the number of colour words given a `ColourKey` of their own (0: none);
         hide_colours: the one embedding that stands for every colour word in the prefix's text
-        (`TinyVLAConfig.colours_by_gate`)."""
+        (`TinyVLAConfig.colours_by_gate`); colour_reference: the key also sees each image's mean colour."""
         super().__init__()
         self.query = nn.Linear(dim, dim)
         self.phrase_embed = nn.Parameter(torch.zeros(self.PHRASES, dim))
         if colour_key:
-            self.colour_key = ColourKey(colour_key)
+            self.colour_key = ColourKey(colour_key, reference=colour_reference)
         if hide_colours:
             self.a_colour = nn.Parameter(torch.randn(dim) * 0.02)
 
@@ -162,9 +162,11 @@ class ColourKey(nn.Module):
     blocks among the table's). Where in the cell, and which thing, is the kind word's to say.
     Kept this small because it runs on every pixel (its cost: `bench/colour_key.py`)."""
 
-    def __init__(self, colours: int, hidden: int = 16):
+    def __init__(self, colours: int, hidden: int = 16, reference: bool = False):
+        """reference: each block's input also holds its image's mean colour (`TinyVLAConfig.colour_reference`)."""
         super().__init__()
-        self.pixel = nn.Sequential(nn.Linear(3, hidden), nn.SiLU())
+        self.reference = reference
+        self.pixel = nn.Sequential(nn.Linear(6 if reference else 3, hidden), nn.SiLU())
         self.read = nn.Linear(hidden, colours)
 
     def forward(self, pixels: Tensor, cells: int) -> Tensor:
@@ -175,7 +177,10 @@ class ColourKey(nn.Module):
         k = side // cells
         if k % 2 == 0:  # each 2 × 2 block's mean colour stands for its pixels: a quarter of the cost, as blind to shape
             pixels, k = F.avg_pool2d(pixels, 2), k // 2
-        logits = self.read(self.pixel(pixels.permute(0, 2, 3, 1)))  # (N, H, W, colours)
+        blocks = pixels.permute(0, 2, 3, 1)  # (N, H, W, 3)
+        if self.reference:  # the image's mean colour beside each block's
+            blocks = torch.cat([blocks, pixels.mean((2, 3))[:, None, None, :].expand_as(blocks)], dim=-1)
+        logits = self.read(self.pixel(blocks))  # (N, H, W, colours)
         cell = logits.reshape(n, cells, k, cells, k, -1).amax((2, 4))  # (N, cells, cells, colours)
         return cell.reshape(n, cells * cells, -1)
 
@@ -403,7 +408,8 @@ class TinyVLA(nn.Module):
         if cfg.grounding_dim:
             self.prefix.grounding_head = nn.Sequential(nn.Linear(w, w), nn.SiLU(), nn.Linear(w, cfg.grounding_dim))
         if cfg.word_gate:
-            self.prefix.word_gate = WordGate(w, len(cfg.colour_words) if cfg.colour_key else 0, cfg.colours_by_gate)
+            self.prefix.word_gate = WordGate(w, len(cfg.colour_words) if cfg.colour_key else 0, cfg.colours_by_gate,
+                                             cfg.colour_reference)
         elif cfg.kind_words or cfg.colour_words:
             self.prefix.word_cell_head = nn.Linear(w, w)  # a prompt token's query against the image tokens
         if cfg.kind_words or cfg.colour_words:
