@@ -5,10 +5,11 @@ head's probability (`vision.kind_head`, sigmoid) that the instructed object's ki
 third-person token cell of its centre, split into held-out compositions (a green ball, a purple
 bowl, an orange cup: kinds pre-training never showed in that colour) and the rest; with a colour
 head, its probability of the object's colour there likewise; with the word gate, also the gate's
-match of the prompt's colour word and kind word on that cell. It also prints, for each held-out
-composition, the kinds (and colours) the heads read there most. A held-out object the
-head does not call its kind is lost before any word is read: a policy that needs the kind word
-(a crowd with a same-coloured other kind) then cannot find it.
+match of the prompt's colour word and kind word on that cell, and of the colour word on the cell
+of the scene's twin (the object of the same kind in the other colour: what the word must not match).
+It also prints, for each held-out composition, the kinds (and colours) the heads read there most. A
+held-out object the head does not call its kind is lost before any word is read: a policy that
+needs the kind word (a crowd with a same-coloured other kind) then cannot find it.
 
     python experiments/heldout_perception.py --checkpoints runs/v7zr-stage2/model runs/v7zz-stage2/model --out perception.json
 
@@ -53,7 +54,7 @@ def read_cell(model: TinyVLA, cell, trials: int, split: str, suite: SuiteConfig)
             ids = model.tokenizer([s.prompt for s in scenes])[0]
             gate = torch.sigmoid(model.gate_logits(features, ids)).numpy()
             ids = ids.tolist()
-    kind_p, reads, colour_p, colour_reads, colour_match, kind_match = [], [], [], [], [], []
+    kind_p, reads, colour_p, colour_reads, colour_match, kind_match, colour_other = [], [], [], [], [], [], []
     for i, s in enumerate(scenes):
         target = s.objects[s.goal.obj]
         at = token_cell(points[i, s.goal.obj], model.cfg.grid)
@@ -66,11 +67,15 @@ def read_cell(model: TinyVLA, cell, trials: int, split: str, suite: SuiteConfig)
             words = model.tokenizer.index
             colour_match.append(float(gate[i, ids[i].index(words[target.colour]), at]))
             kind_match.append(float(gate[i, ids[i].index(words[target.kind]), at]))
+            # the instructed colour word on the cell's look-alike: the object of the same kind in the other colour
+            twin = next(k for k, o in enumerate(s.objects) if k != s.goal.obj and o.kind == target.kind)
+            colour_other.append(float(gate[i, ids[i].index(words[target.colour]), token_cell(points[i, twin], model.cfg.grid)]))
     out = {"kind_p": float(np.mean(kind_p)), "reads": np.mean(reads, 0).tolist()}
     if colours is not None:
         out |= {"colour_p": float(np.mean(colour_p)), "colour_reads": np.mean(colour_reads, 0).tolist()}
     if gate is not None:
-        out |= {"gate_colour": float(np.mean(colour_match)), "gate_kind": float(np.mean(kind_match))}
+        out |= {"gate_colour": float(np.mean(colour_match)), "gate_kind": float(np.mean(kind_match)),
+                "gate_colour_on_twin": float(np.mean(colour_other))}
     return out
 
 
@@ -89,7 +94,7 @@ def main() -> None:
     suite, report = SuiteConfig(), {}
     print(f"{args.trials} {args.split} scenes per colour cell; the heads on the instructed object's token\n")
     print("| checkpoint | held-out: p(its kind) | seen: p(its kind) | held-out: p(its colour) | seen: p(its colour) "
-          "| held-out: gate colour / kind word | seen: gate colour / kind word |")
+          "| held-out: gate colour / kind word / colour word on the twin | seen: the same |")
     print("|---|---|---|---|---|---|---|")
     for path in args.checkpoints:
         model = TinyVLA.from_pretrained(path).eval()
@@ -100,7 +105,8 @@ def main() -> None:
                  "seen": [n for n, c in zip(per, chosen) if (c.group, c.instructed) not in held]}
         mean = {k: {f: float(np.mean([per[n][f] for n in v])) for f in per[v[0]] if not f.endswith("reads")}
                 for k, v in split.items()}
-        gate = {k: f"{m['gate_colour']:.2f} / {m['gate_kind']:.2f}" if "gate_kind" in m else "–" for k, m in mean.items()}
+        gate = {k: f"{m['gate_colour']:.2f} / {m['gate_kind']:.2f} / {m['gate_colour_on_twin']:.2f}" if "gate_kind" in m
+                else "–" for k, m in mean.items()}
         colour = {k: f"{m['colour_p']:.2f}" if "colour_p" in m else "–" for k, m in mean.items()}
         print(f"| {path} | {mean['held']['kind_p']:.2f} | {mean['seen']['kind_p']:.2f} | {colour['held']} | {colour['seen']} "
               f"| {gate['held']} | {gate['seen']} |")
