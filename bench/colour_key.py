@@ -10,7 +10,6 @@ the key. The arms take turns, round by round; prints medians and the ratio to th
 from __future__ import annotations
 
 import argparse
-import statistics
 import time
 
 import torch
@@ -19,6 +18,7 @@ from delock.backends.tiny import TinyVLA, TinyVLAConfig
 from delock.policy import Observation, TrainBatch
 from delock.pretrain import vocabulary
 from delock.suites.tabletop.world import COLOURS, KIND_CLASSES
+from interleaved import interleaved_medians, print_ratios  # bench/, beside this script
 
 
 def make_step(colour_key: bool, batch: int):
@@ -55,17 +55,7 @@ def main() -> None:
     args = ap.parse_args()
     torch.set_num_threads(1)
     steps = {"word gate": make_step(False, args.batch), "word gate + colour key": make_step(True, args.batch)}
-    for step in steps.values():  # warm up the allocator
-        for _ in range(3):
-            step()
-    times: dict[str, list[float]] = {name: [] for name in steps}
-    for _ in range(args.rounds):
-        for name, step in steps.items():
-            times[name] += [step() for _ in range(args.steps)]
-    base = statistics.median(times["word gate"])
-    for name, t in times.items():
-        median = statistics.median(t)
-        print(f"{name:24s} {median * 1e3:7.1f} ms/step  ×{median / base:.2f}")
+    print_ratios(interleaved_medians(steps, args.rounds, args.steps), "word gate", width=24)
 
 
 if __name__ == "__main__":

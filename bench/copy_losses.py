@@ -12,7 +12,6 @@ medians and the ratio to the step without copies.
 from __future__ import annotations
 
 import argparse
-import statistics
 import time
 
 import torch
@@ -21,6 +20,7 @@ from delock.backends.tiny import TinyVLA, TinyVLAConfig
 from delock.policy import Observation, TrainBatch
 from delock.pretrain import vocabulary
 from delock.train import adamw
+from interleaved import interleaved_medians, print_ratios  # bench/, beside this script
 
 KINDS = 8
 COLOURS = 8
@@ -68,17 +68,7 @@ def main() -> None:
             "gray, a quarter of the rows": co_trained(0.25, None), "flat, a quarter of the rows": co_trained(None, 0.25),
             "gray and flat, a quarter each": co_trained(0.25, 0.25)}
     steps = {name: make_step(loss_of, args.batch) for name, loss_of in arms.items()}
-    for step in steps.values():  # warm up the allocator
-        for _ in range(3):
-            step()
-    times: dict[str, list[float]] = {name: [] for name in arms}
-    for _ in range(args.rounds):
-        for name, step in steps.items():
-            times[name] += [step() for _ in range(args.steps)]
-    base = statistics.median(times["no copies"])
-    for name, t in times.items():
-        median = statistics.median(t)
-        print(f"{name:30s} {median * 1e3:7.1f} ms/step  ×{median / base:.2f}")
+    print_ratios(interleaved_medians(steps, args.rounds, args.steps), "no copies", width=30)
 
 
 if __name__ == "__main__":

@@ -293,28 +293,31 @@ def colour_targets(points: Tensor, grid: int, colours: int) -> Tensor:
 def occupied_cells(points: Tensor, grid: int) -> Tensor:
     """(B, M, ≥ 2) object points (row, col as fractions; NaN rows: no object) -> (B, grid²) of 0/1:
     the cells that hold some object's centre, whatever its kind or colour."""
-    seen = ~torch.isnan(points[..., :2]).any(-1)
-    safe = points[..., :2].nan_to_num(0.0)
-    cell = (safe[..., 0] * grid).floor().long().clamp(0, grid - 1) * grid + (safe[..., 1] * grid).floor().long().clamp(0, grid - 1)
+    seen, cell = _object_cells(points, grid)
     out = torch.zeros(points.shape[0], grid * grid, dtype=torch.float32, device=points.device)
-    return out.scatter_add_(1, cell, seen.to(torch.float32)).clamp_max_(1.0)
+    return out.scatter_reduce_(1, torch.where(seen, cell, 0), seen.float(), reduce="amax")
+
+
+def _object_cells(points: Tensor, grid: int) -> tuple[Tensor, Tensor]:
+    """(B, M) each object point's row-major cell index on a grid × grid image, and whether the point
+    is an object at all (no NaN)."""
+    seen = ~torch.isnan(points).any(-1)
+    rc = (points[..., :2].nan_to_num(0.0) * grid).floor().long().clamp(0, grid - 1)
+    return seen, rc[..., 0] * grid + rc[..., 1]
 
 
 def _cell_targets(points: Tensor, grid: int, classes: int, column: int, what: str, uncoloured: bool = False) -> Tensor:
     """(B, grid², classes) of 0/1: which classes (column `column` of the points) stand in each cell;
     with `uncoloured`, a class index of -1 marks an object that has none."""
     batch = points.shape[0]
-    seen = ~torch.isnan(points).any(-1)
-    safe = points.nan_to_num(0.0)
-    row = (safe[..., 0] * grid).floor().long().clamp(0, grid - 1)
-    col = (safe[..., 1] * grid).floor().long().clamp(0, grid - 1)
-    label = safe[..., column].long()
+    seen, cell = _object_cells(points, grid)
+    label = points[..., column].nan_to_num(0.0).long()
     if uncoloured:
         seen = seen & (label != -1)
     if bool(((label < 0) | (label >= classes))[seen].any()):
         raise ValueError(f"object {what} indices must lie in [0, {classes}), the {what} head's classes")
     out = torch.zeros(batch, grid * grid * classes, dtype=torch.float32, device=points.device)
-    index = (row * grid + col) * classes + label
+    index = cell * classes + label
     # amax: an unseen row adds a 0 (at index 0), which never clears a seen object's 1
     out.scatter_reduce_(1, torch.where(seen, index, 0), seen.float(), reduce="amax")
     return out.view(batch, grid * grid, classes)
