@@ -747,3 +747,87 @@ def test_colour_reference_gives_the_key_each_images_mean_colour_and_no_shape(tmp
           "--word-weight", "1", "--word-gate", "--colour-key", "--colour-reference", "--out", str(tmp_path / "r")])
     model = TinyVLA.from_pretrained(tmp_path / "r" / "model")
     assert model.cfg.colour_reference and model.prefix.word_gate.colour_key.pixel[0].in_features == 6
+
+
+def test_key_colour_loss_gives_every_colour_every_coloured_cell_and_leaves_foods_out(tmp_path):
+    from delock.backends.tiny.model import ImageFeatures
+    from delock.cli import main
+    from delock.pretrain import PretrainConfig
+
+    torch.manual_seed(0)
+    words = ("put", "green", "red", "ball", "cup", "carrot", "on", "plate")
+    cfg = TinyVLAConfig.preset("debug", words=words, kind_words=("ball", "cup", "carrot"), colour_words=("green", "red"),
+                               word_gate=True, colour_key=True)
+    model = TinyVLA(cfg)
+    g, n = cfg.grid, len(cfg.cameras) * cfg.grid ** 2
+    logits = torch.randn(2, n, 2)
+    features = ImageFeatures(torch.zeros(2, n, cfg.width), torch.ones(2, n, dtype=torch.bool), logits)
+    # sample 0: a red cup in cell 0, a carrot (no colour) in the last cell; sample 1: a carrot only
+    pts = torch.tensor([[[0.1, 0.1, 1.0, 1.0], [0.9, 0.9, 2.0, -1.0]],
+                        [[0.9, 0.9, 2.0, -1.0], [NAN, NAN, NAN, NAN]]])
+    objects = {c: pts for c in cfg.cameras}
+    loss = model.key_colour_loss(features, objects)
+    # closed form: per camera the red cup's cell alone, both colours summed (red 1, green 0), mean over the two cameras' cells
+    bce = torch.nn.functional.binary_cross_entropy_with_logits
+    cells = [0, g * g]
+    expected = torch.stack([bce(logits[0, i], torch.tensor([0.0, 1.0]), reduction="sum") for i in cells]).mean()
+    torch.testing.assert_close(loss[0], expected)
+    assert loss[1] == 0.0  # a food's cell is left out: nothing to learn from a carrot's colour
+    # why it exists: a prompt naming green gives the key's "red" read-out no gradient through the word loss,
+    # and one through this loss
+    s = cfg.image_size
+    img = torch.randint(0, 256, (2, s, s, 3), generator=torch.Generator().manual_seed(1), dtype=torch.uint8)
+    batch = TrainBatch(Observation({c: img for c in cfg.cameras}, torch.zeros(2, cfg.state_dim)),
+                       ("put green ball on plate",) * 2, torch.randn(2, cfg.horizon, cfg.action_dim), objects=objects)
+    read = model.prefix.word_gate.colour_key.read
+    for head, red_moves in (("words", False), ("key_colours", True)):
+        model.zero_grad()
+        model(batch, torch.Generator().manual_seed(0), heads=(head,))[head].sum().backward()
+        assert (read.weight.grad[1].abs().sum() > 0) == red_moves
+    # refusals: no key
+    plain = TinyVLA(dataclasses.replace(cfg, colour_key=False))
+    with pytest.raises(ValueError, match="key_colours needs the colour key"):
+        plain(batch, heads=("key_colours",))
+    with pytest.raises(ValueError, match="key_colour_weight needs --colour-key"):
+        PretrainConfig(word_weight=1.0, word_gate=True, key_colour_weight=1.0)
+    with pytest.raises(ValueError, match="key_colour_weight must be >= 0"):
+        PretrainConfig(word_weight=1.0, word_gate=True, colour_key=True, key_colour_weight=-1.0)
+    # the CLI trains it and logs it
+    main(["pretrain", "--episodes", "4", "--batch-size", "4", "--warmup-steps", "1", "--size", "debug", "--steps", "2",
+          "--word-weight", "1", "--word-gate", "--colour-key", "--key-colour-weight", "1", "--out", str(tmp_path / "k")])
+    logged = [json.loads(line) for line in (tmp_path / "k" / "metrics.jsonl").read_text().splitlines()]
+    assert logged and all("key_colours_loss" in row for row in logged)
+
+
+def test_colour_key_gain_scales_the_keys_inputs(tmp_path):
+    from delock.backends.tiny.model import ColourKey
+    from delock.cli import main
+    from delock.pretrain import PretrainConfig
+
+    torch.manual_seed(0)
+    plain, gained = ColourKey(3), ColourKey(3, gain=8.0)
+    gained.load_state_dict(plain.state_dict())
+    pixels = torch.rand(2, 3, 16, 16) * 2 - 1
+    # closed form: a gain of 8 is the unit-gain key with its first layer's weights times 8
+    with torch.no_grad():
+        plain.pixel[0].weight.mul_(8.0)
+    torch.testing.assert_close(gained(pixels, 4), plain(pixels, 4))
+    with pytest.raises(ValueError, match="gain must be > 0"):
+        ColourKey(3, gain=0.0)
+    words = ("put", "green", "red", "ball", "cup", "on", "plate")
+    cfg = TinyVLAConfig.preset("debug", words=words, kind_words=("ball", "cup"), colour_words=("green", "red"),
+                               word_gate=True, colour_key=True, colour_key_gain=8.0)
+    assert TinyVLA(cfg).prefix.word_gate.colour_key.gain == 8.0
+    with pytest.raises(ValueError, match="colour_key_gain needs colour_key"):
+        dataclasses.replace(cfg, colour_key=False, colour_key_gain=8.0)
+    with pytest.raises(ValueError, match="colour_key_gain must be > 0"):
+        dataclasses.replace(cfg, colour_key_gain=-1.0)
+    with pytest.raises(ValueError, match="colour_key_gain needs --colour-key"):
+        PretrainConfig(word_weight=1.0, word_gate=True, colour_key_gain=8.0)
+    # a keyed checkpoint continued at another gain gets a fresh key (its logits would mean something else), the rest kept
+    common = ["pretrain", "--episodes", "4", "--batch-size", "4", "--warmup-steps", "1", "--size", "debug", "--steps", "2",
+              "--word-weight", "1", "--word-gate", "--colour-key"]
+    main([*common, "--out", str(tmp_path / "a")])
+    main([*common, "--colour-key-gain", "8", "--init", str(tmp_path / "a" / "model"), "--out", str(tmp_path / "b")])
+    after = TinyVLA.from_pretrained(tmp_path / "b" / "model")
+    assert after.cfg.colour_key_gain == 8.0 and after.prefix.word_gate.colour_key.gain == 8.0

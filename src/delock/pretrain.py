@@ -119,6 +119,11 @@ class PretrainConfig:
     # with --colour-key: the key also sees each image's mean colour, a reference for the light
     # (`TinyVLAConfig.colour_reference`)
     colour_reference: bool = False
+    # with --colour-key: its input gain (`TinyVLAConfig.colour_key_gain`; 1: none)
+    colour_key_gain: float = 1.0
+    # with --colour-key: the key's own loss weight (0: none; `TinyVLA.key_colour_loss`): every colour
+    # on every cell that holds a coloured thing, whatever the prompt names
+    key_colour_weight: float = 0.0
     # the action expert's pointing loss weight where the demos say where the thing to grasp is in
     # each image (0: none; model card "A contrast focus, and a pointing loss"): its first
     # cross-attention head must attend there
@@ -194,6 +199,13 @@ class PretrainConfig:
                 raise ValueError(f"{flag} needs --word-gate: it changes how the gate's colour words are read")
         if self.colour_reference and not self.colour_key:
             raise ValueError("colour_reference needs --colour-key: it is the key's reference")
+        if not self.colour_key_gain > 0:
+            raise ValueError(f"colour_key_gain must be > 0, got {self.colour_key_gain}")
+        if self.key_colour_weight < 0:
+            raise ValueError(f"key_colour_weight must be >= 0, got {self.key_colour_weight}")
+        for flag, active in (("colour_key_gain", self.colour_key_gain != 1.0), ("key_colour_weight", self.key_colour_weight > 0)):
+            if active and not self.colour_key:
+                raise ValueError(f"{flag} needs --colour-key: it belongs to the key")
         if self.word_gate and not self.word_weight > 0:
             raise ValueError("word_gate needs --word-weight > 0: the word-cell loss is what teaches each word its cells")
         if self.pointing_weight < 0:
@@ -296,6 +308,7 @@ def co_trained_loss(weights: dict[str, float], gray_share: float = 1.0, flat_sha
     it on luminance-only copies of a `gray_share` of the rows; "colours": its colour head;
     "flat_colours": it on cell-flattened copies of a `flat_share` of the rows; "words": the
     prefix's word-cell head; "flat_words": the word gate's colour words on those flattened copies;
+    "key_colours": the colour key's every colour on the cells of coloured things;
     "pointing": the expert's first cross-attention head on the thing to grasp)."""
     if not weights or any(not w > 0 for w in weights.values()):
         raise ValueError(f"co-training weights must be > 0, got {weights}")
@@ -327,7 +340,8 @@ CO_TRAINING_HEAD_FIELDS = {"object_kinds": "vision.kind_head.", "object_colours"
                            "kind_words": "prefix.word_cell_head.", "colour_words": "prefix.word_cell_head.",
                            "word_gate": "prefix.word_gate.", "cell_colour": "vision.cell_colour.",
                            "colour_key": "prefix.word_gate.colour_key.", "colours_by_gate": "prefix.word_gate.a_colour",
-                           "colour_reference": "prefix.word_gate.colour_key."}
+                           "colour_reference": "prefix.word_gate.colour_key.",
+                           "colour_key_gain": "prefix.word_gate.colour_key."}
 
 
 def with_fresh_heads(model: TinyVLA, cfg: TinyVLAConfig) -> TinyVLA:
@@ -428,7 +442,7 @@ def pretrain_on(cfg: PretrainConfig, data, t_data: float, t0: float) -> Path:
                                      colour_words=tuple(data.meta["object_colours"]) if words_grounded else (),
                                      word_gate=cfg.word_gate, cell_colour=cfg.cell_colour,
                                      colour_key=cfg.colour_key, colours_by_gate=cfg.colours_by_gate,
-                                     colour_reference=cfg.colour_reference)
+                                     colour_reference=cfg.colour_reference, colour_key_gain=cfg.colour_key_gain)
     if cfg.init is None:
         model = TinyVLA(model_cfg)
     else:
@@ -454,6 +468,7 @@ def pretrain_on(cfg: PretrainConfig, data, t_data: float, t0: float) -> Path:
     weights |= {"flat_colours": cfg.flat_colour_weight} if cfg.flat_colour_weight > 0 else {}
     weights |= {"words": cfg.word_weight} if words_grounded else {}
     weights |= {"flat_words": cfg.flat_word_weight} if cfg.flat_word_weight > 0 else {}
+    weights |= {"key_colours": cfg.key_colour_weight} if cfg.key_colour_weight > 0 else {}
     weights |= {"pointing": cfg.pointing_weight} if cfg.pointing_weight > 0 else {}
     loss = {"loss_fn": co_trained_loss(weights, cfg.gray_share, cfg.flat_share)} if weights else {}
     batches = DatasetBatches([data], action_repr=cfg.action_repr, horizon=model_cfg.horizon,

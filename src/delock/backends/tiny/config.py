@@ -75,6 +75,10 @@ class TinyVLAConfig:
     # and tint): a colour told against the scene's light, as a pixel alone cannot (orange under a
     # green-gained tint is yellow's RGB). Still no shape: one reference per image.
     colour_reference: bool = False
+    # The colour key's input gain: each block's RGB in [-1, 1] times this before the key's first
+    # layer. Orange lies between red and yellow, and telling it apart needs a steep boundary, which
+    # Adam's steps of lr reach only slowly at a unit gain (experiments/colour_key_fit.py).
+    colour_key_gain: float = 1.0
 
     def __post_init__(self) -> None:
         if not self.cameras:
@@ -103,6 +107,10 @@ class TinyVLAConfig:
             raise ValueError("colour_key needs the word gate with colour words (word_gate, colour_words): it is their key")
         if self.colour_reference and not self.colour_key:
             raise ValueError("colour_reference needs colour_key: it is the key's reference")
+        if not self.colour_key_gain > 0:
+            raise ValueError(f"colour_key_gain must be > 0, got {self.colour_key_gain}")
+        if self.colour_key_gain != 1.0 and not self.colour_key:
+            raise ValueError("colour_key_gain needs colour_key: it is the key's input gain")
         if self.colours_by_gate and not (self.word_gate and self.colour_words):
             raise ValueError("colours_by_gate needs the word gate with colour words (word_gate, colour_words): "
                              "the gate is then the colour words' only way in")

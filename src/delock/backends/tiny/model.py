@@ -44,7 +44,8 @@ from delock.checkpoint import (CheckpointError, atomic_write_bytes, atomic_write
 from delock.flow import flow_matching_pair, sample_flow_time
 from delock.policy import Observation, PrefixAttention, TrainBatch
 
-CO_TRAINING_HEADS = ("grounding", "kinds", "gray_kinds", "colours", "flat_colours", "words", "flat_words", "pointing")  # `TinyVLA.co_training_losses`
+CO_TRAINING_HEADS = ("grounding", "kinds", "gray_kinds", "colours", "flat_colours", "words", "flat_words",
+                     "key_colours", "pointing")  # `TinyVLA.co_training_losses`
 VLM_LORA_PATTERN = r"prefix\.blocks\.\d+\.(attn\.(q|k|v|o)_proj|mlp\.(up|down)_proj)"
 EXPERT_LORA_PATTERN = r"expert\.blocks\.\d+\.((self_attn|cross_attn)\.(q|k|v|o)_proj|mlp\.(up|down)_proj)"
 
@@ -124,15 +125,17 @@ class WordGate(nn.Module):
 
     PHRASES = 2  # the thing acted on, and where it goes ("put red ball on blue plate")
 
-    def __init__(self, dim: int, colour_key: int = 0, hide_colours: bool = False, colour_reference: bool = False):
+    def __init__(self, dim: int, colour_key: int = 0, hide_colours: bool = False, colour_reference: bool = False,
+                 colour_key_gain: float = 1.0):
         """colour_key: the number of colour words given a `ColourKey` of their own (0: none);
         hide_colours: the one embedding that stands for every colour word in the prefix's text
-        (`TinyVLAConfig.colours_by_gate`); colour_reference: the key also sees each image's mean colour."""
+        (`TinyVLAConfig.colours_by_gate`); colour_reference: the key also sees each image's mean
+        colour; colour_key_gain: its input gain (`TinyVLAConfig.colour_key_gain`)."""
         super().__init__()
         self.query = nn.Linear(dim, dim)
         self.phrase_embed = nn.Parameter(torch.zeros(self.PHRASES, dim))
         if colour_key:
-            self.colour_key = ColourKey(colour_key, reference=colour_reference)
+            self.colour_key = ColourKey(colour_key, reference=colour_reference, gain=colour_key_gain)
         if hide_colours:
             self.a_colour = nn.Parameter(torch.randn(dim) * 0.02)
 
@@ -162,10 +165,13 @@ class ColourKey(nn.Module):
     blocks among the table's). Where in the cell, and which thing, is the kind word's to say.
     Kept this small because it runs on every pixel (its cost: `bench/colour_key.py`)."""
 
-    def __init__(self, colours: int, hidden: int = 16, reference: bool = False):
-        """reference: each block's input also holds its image's mean colour (`TinyVLAConfig.colour_reference`)."""
+    def __init__(self, colours: int, hidden: int = 16, reference: bool = False, gain: float = 1.0):
+        """reference: each block's input also holds its image's mean colour (`TinyVLAConfig.colour_reference`);
+        gain: the inputs' scale before the first layer (`TinyVLAConfig.colour_key_gain`)."""
         super().__init__()
-        self.reference = reference
+        if not gain > 0:
+            raise ValueError(f"the colour key's gain must be > 0, got {gain}")
+        self.reference, self.gain = reference, float(gain)
         self.pixel = nn.Sequential(nn.Linear(6 if reference else 3, hidden), nn.SiLU())
         self.read = nn.Linear(hidden, colours)
 
@@ -180,7 +186,7 @@ class ColourKey(nn.Module):
         blocks = pixels.permute(0, 2, 3, 1)  # (N, H, W, 3)
         if self.reference:  # the image's mean colour beside each block's
             blocks = torch.cat([blocks, pixels.mean((2, 3))[:, None, None, :].expand_as(blocks)], dim=-1)
-        logits = self.read(self.pixel(blocks))  # (N, H, W, colours)
+        logits = self.read(self.pixel(blocks * self.gain if self.gain != 1.0 else blocks))  # (N, H, W, colours)
         cell = logits.reshape(n, cells, k, cells, k, -1).amax((2, 4))  # (N, cells, cells, colours)
         return cell.reshape(n, cells * cells, -1)
 
@@ -412,7 +418,7 @@ class TinyVLA(nn.Module):
             self.prefix.grounding_head = nn.Sequential(nn.Linear(w, w), nn.SiLU(), nn.Linear(w, cfg.grounding_dim))
         if cfg.word_gate:
             self.prefix.word_gate = WordGate(w, len(cfg.colour_words) if cfg.colour_key else 0, cfg.colours_by_gate,
-                                             cfg.colour_reference)
+                                             cfg.colour_reference, cfg.colour_key_gain)
         elif cfg.kind_words or cfg.colour_words:
             self.prefix.word_cell_head = nn.Linear(w, w)  # a prompt token's query against the image tokens
         if cfg.kind_words or cfg.colour_words:
@@ -596,7 +602,8 @@ class TinyVLA(nn.Module):
         "colours": its colour head; "flat_colours": that head on copies flattened to the encoder's
         cells (`cell_flattened`), on a random `flat_share` of the rows likewise; "words": the
         prefix's word-cell head; "flat_words": with the word gate, its colour words' cell loss on
-        those same flattened copies (one encoder pass for both); "pointing": the expert's first
+        those same flattened copies (one encoder pass for both); "key_colours": the colour key's
+        every colour on the cells that hold a coloured thing (`key_colour_loss`); "pointing": the expert's first
         cross-attention head on the thing to grasp)."""
         unknown = set(heads) - set(CO_TRAINING_HEADS)
         if unknown:
@@ -634,7 +641,9 @@ class TinyVLA(nn.Module):
         if "flat_words" in heads and not (self.cfg.word_gate and self.cfg.colour_words):
             raise ValueError("flat_words needs the word gate with colour words (word_gate, colour_words): "
                              "it trains the gate's colour words on flattened copies")
-        if {"colours", "flat_colours", "flat_words"} & set(heads):  # the losses that read the colour labels
+        if "key_colours" in heads and not self.cfg.colour_key:
+            raise ValueError("key_colours needs the colour key (colour_key): it is the key's own loss")
+        if {"colours", "flat_colours", "flat_words", "key_colours"} & set(heads):  # the losses that read the colour labels
             if {"colours", "flat_colours"} & set(heads) and not self.cfg.object_colours:
                 raise ValueError("this model has no colour head (object_colours = 0)")
             if batch.objects is None or any(batch.objects[c].shape[-1] < 4 for c in self.cfg.cameras if c in batch.objects):
@@ -681,6 +690,8 @@ class TinyVLA(nn.Module):
             else:
                 logits = self.word_cell_logits(tokens)
             out["words"] = self.word_cell_loss(logits, features.mask, batch.prompts, batch.objects)
+        if "key_colours" in heads:
+            out["key_colours"] = self.key_colour_loss(features, batch.objects)
         return out
 
     def gate_logits(self, features: ImageFeatures, ids: Tensor) -> Tensor:
@@ -742,6 +753,25 @@ class TinyVLA(nn.Module):
             seen = torch.where(colour_rows, seen * occupied[:, None, :], seen)
         per_word = (bce * seen).sum(-1) / seen.sum(-1).clamp_min(1.0)
         return (per_word * named).sum(1) / named.sum(1).clamp_min(1)
+
+    def key_colour_loss(self, features: ImageFeatures, objects: Mapping[str, Tensor]) -> Tensor:
+        """Per-sample binary cross-entropy of the colour key's logits (`ImageFeatures.colour_logits`)
+        against which colours stand in each cell (`colour_targets`), summed over the colours, mean
+        over the cells that hold a coloured thing's centre, in every camera (0 for a sample with none).
+
+        The word-cell loss trains a colour word only where a prompt names it, so "orange" meets a
+        yellow thing as a negative only when a scene puts one beside the orange thing it names;
+        this gives every colour every coloured cell. A food's cell (no colour label: a carrot is
+        orange) and the table's are left out: the key says what colour a thing wears, not whether
+        it is one."""
+        if features.colour_logits is None:
+            raise ValueError("this model has no colour key: its image features carry no colour_logits")
+        device, classes = features.colour_logits.device, len(self.cfg.colour_words)
+        targets = torch.cat([colour_targets(objects[c].to(device, torch.float32), self.cfg.grid, classes)
+                             for c in self.cfg.cameras], dim=1)  # (B, cams·g², colours)
+        coloured = targets.amax(-1)  # (B, cams·g²): a cell that holds some coloured thing's centre
+        bce = F.binary_cross_entropy_with_logits(features.colour_logits, targets, reduction="none").sum(-1)
+        return (bce * coloured).sum(1) / coloured.sum(1).clamp_min(1.0)
 
     def kind_loss(self, features: ImageFeatures, objects: Mapping[str, Tensor]) -> Tensor:
         """Per-sample binary cross-entropy of the kind head on every handed-on image token against
