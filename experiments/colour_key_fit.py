@@ -16,6 +16,7 @@ Variants (`--variants`):
 each at every `--gains` (`TinyVLAConfig.colour_key_gain`, the key's input gain).
 
     python experiments/colour_key_fit.py --checkpoints runs/v7gh-stage2/model --out key_fit.json
+    python experiments/colour_key_fit.py --variants --checkpoints runs/v7gs-stage2/model   # read only
 
 Used by docs/model_card.md, "The key's own colour loss" (why stage 2 got `--key-colour-weight`
 and `--colour-key-gain 8`).
@@ -122,7 +123,8 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=6000)
     ap.add_argument("--lr", type=float, default=3e-4, help="stage 2's rate")
     ap.add_argument("--batch", type=int, default=32)
-    ap.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=VARIANTS)
+    ap.add_argument("--variants", nargs="*", default=list(VARIANTS), choices=VARIANTS,
+                    help="none: only read the --checkpoints' keys")
     ap.add_argument("--gains", nargs="+", type=float, default=[1.0, 8.0])
     ap.add_argument("--checkpoints", nargs="*", default=[], help="models whose colour keys to read as well")
     ap.add_argument("--seed", type=int, default=0)
@@ -143,9 +145,10 @@ def main() -> None:
         read = palette_read(key)
         report["checkpoints"][path] = {"palette": read, "summary": summary(read)}
         print(table(f"checkpoint {path}", read))
-    t0 = time.time()
-    images, points, named = frames(args.scenes, args.seed)
-    print(f"\n{len(images)} frames rendered in {time.time() - t0:.1f} s; each key: {args.steps} steps of {args.batch} at lr {args.lr}")
+    if args.variants:
+        t0 = time.time()
+        images, points, named = frames(args.scenes, args.seed)
+        print(f"\n{len(images)} frames rendered in {time.time() - t0:.1f} s; each key: {args.steps} steps of {args.batch} at lr {args.lr}")
     for variant in args.variants:
         for gain in args.gains:
             t0 = time.time()
