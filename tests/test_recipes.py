@@ -77,3 +77,23 @@ def test_post_train_is_deterministic_whatever_ran_before(tmp_path):
                                progress=False))
     for (k, a), (_, b) in zip(outs[0].state_dict().items(), outs[1].state_dict().items()):
         assert torch.equal(a, b), k
+
+
+@pytest.mark.parametrize("name", ["delock", "frozen_vis", "no_vis_anchor", "sft"])
+def test_the_colour_key_is_part_of_the_visual_encoder_for_every_recipe(name):
+    """The word gate's colour key reads pixels: a post-training in a new light must be able to adapt
+    it, under the anchor with the encoder (and frozen with it for frozen_vis)."""
+    torch.manual_seed(0)
+    words = ("put", "green", "red", "ball", "cup", "on", "plate")
+    keyed = TinyVLA(TinyVLAConfig.preset("debug", words=words, kind_words=("ball", "cup"), colour_words=("green", "red"),
+                                         word_gate=True, colour_key=True))
+    key = [n for n, _ in keyed.named_parameters() if n.startswith("prefix.word_gate.colour_key.")]
+    assert key and set(key) <= set(keyed.vision_parameters())
+    vision_trains, _, _, has_anchor, _ = EXPECTED[name]
+    model, anchor = prepare(get_recipe(name), copy.deepcopy(keyed), tiny_param_groups(keyed))
+    trains = {n.replace("base_model.model.", "") for n, p in model.named_parameters() if p.requires_grad}
+    assert all((n in trains) == vision_trains for n in key)
+    if has_anchor:
+        assert set(key) <= set(anchor.names)
+    # a model without a key: θ_v is the encoder alone (no glob that matches nothing)
+    assert not any(n.startswith("prefix.") for n in TinyVLA(TinyVLAConfig.preset("debug", words=words)).vision_parameters())

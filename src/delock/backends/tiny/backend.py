@@ -49,12 +49,15 @@ def model_dir(path: str | Path) -> Path:
 
 
 def tiny_param_groups(model: TinyVLA) -> ParamGroups:
-    """The tiny VLA's parts: `vision.*` (θ_v), `prefix.*` (the language backbone, LoRA r16),
-    `expert.*` (the action expert, LoRA r32) and the projections that stay trainable under LoRA."""
+    """The tiny VLA's parts: `vision.*` (θ_v) with the word gate's colour key where the model has
+    one (it reads pixels: a post-training in a new light must be able to adapt it, under the anchor
+    as the encoder is), `prefix.*` (the language backbone, LoRA r16), `expert.*` (the action
+    expert, LoRA r32) and the projections that stay trainable under LoRA."""
     lora, projections = model.lora_groups(), model.projection_patterns()
-    return ParamGroups(vision=("vision.*",), vlm_lora=lora["vlm"], expert_lora=lora["action_expert"],
+    vision = tuple(f"{n}*" for n in model.vision_prefixes())
+    return ParamGroups(vision=vision, vlm_lora=lora["vlm"], expert_lora=lora["action_expert"],
                        projections=projections,
-                       parts=(("vision", ("vision.*",)), ("projections", projections), ("vlm", ("prefix.*",)),
+                       parts=(("vision", vision), ("projections", projections), ("vlm", ("prefix.*",)),
                               ("action_expert", ("expert.*",))))
 
 

@@ -841,8 +841,13 @@ class TinyVLA(nn.Module):
         loss = (self.velocity(prefix, x_t, t, pointer) - target).pow(2).mean(dim=(1, 2))
         return loss, hidden, features.mask, (tokens, mask), features
 
+    def vision_prefixes(self) -> tuple[str, ...]:
+        """The name prefixes of θ_v: the encoder, and the colour key where there is one (it reads the
+        pixels as the encoder does, so it is anchored, frozen or trained with it)."""
+        return ("vision.",) + (("prefix.word_gate.colour_key.",) if self.cfg.colour_key else ())
+
     def vision_parameters(self) -> list[str]:
-        return [n for n, _ in self.named_parameters() if n.startswith("vision.")]
+        return [n for n, _ in self.named_parameters() if n.startswith(self.vision_prefixes())]
 
     def lora_groups(self) -> dict[str, str]:
         return {"vlm": VLM_LORA_PATTERN, "action_expert": EXPERT_LORA_PATTERN}
