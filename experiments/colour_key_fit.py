@@ -6,7 +6,8 @@ scenes drawn as stage 2 draws them (contrast share 0.7, held-out compositions re
 look-alike mix, the training range of set-ups; both cameras), fits a fresh key on them under
 each loss variant with Adam at stage 2's rate, and reads every fitted key, and the keys of the
 `--checkpoints` given, on the palette's colours: p(colour word) on each colour's base, dark and
-light shade, on the foods that wear a colour (carrot, banana, apple), on the gripper and the table.
+light shade, on the foods that wear a colour (carrot, banana, apple), on the gripper and the table;
+with `--setups`, also as a set-up's cameras see them (benchmark v2's deployment light).
 
 Variants (`--variants`):
 - "word": the colour rows of the word-cell loss as `TinyVLA.word_cell_loss` counts them with a
@@ -17,6 +18,7 @@ each at every `--gains` (`TinyVLAConfig.colour_key_gain`, the key's input gain).
 
     python experiments/colour_key_fit.py --checkpoints runs/v7gh-stage2/model --out key_fit.json
     python experiments/colour_key_fit.py --variants --checkpoints runs/v7gs-stage2/model   # read only
+    python experiments/colour_key_fit.py --variants --setups default deployment --checkpoints runs/v7gs-stage2/model
 
 Used by docs/model_card.md, "The key's own colour loss" (why stage 2 got `--key-colour-weight`
 and `--colour-key-gain 8`).
@@ -38,6 +40,7 @@ from delock.checkpoint import atomic_write_json
 from delock.suites.tabletop import SuiteConfig
 from delock.suites.tabletop.env import TabletopEnv
 from delock.suites.tabletop.palette import INDEX, RGB
+from delock.suites.tabletop.setup import SETUPS, Setup
 from delock.suites.tabletop.world import COLOURS
 
 GRID = 8  # the model's token grid at 64 px with --stem-channels 16 48 --token-merge 2
@@ -88,12 +91,13 @@ def fit(variant: str, gain: float, images, points, named, steps: int, lr: float,
     return key
 
 
-def palette_read(key: ColourKey) -> dict[str, list[float]]:
-    """p(each colour word) on one uniform block of each palette colour in `READ` (a reference key sees
-    the table's colour as its image's mean)."""
-    rgb = torch.tensor(np.array([RGB[INDEX[n]] for n in READ]), dtype=torch.float32) / 127.5 - 1
+def palette_read(key: ColourKey, setup: Setup = SETUPS["default"]) -> dict[str, list[float]]:
+    """p(each colour word) on one uniform block of each palette colour in `READ`, as `setup`'s
+    cameras see it (its light, tint and haze; a reference key sees the table's colour as its image's mean)."""
+    seen = setup.appearance(np.array([RGB[INDEX[n]] for n in [*READ, "table"]], dtype=np.uint8))
+    rgb = torch.tensor(seen[:-1], dtype=torch.float32) / 127.5 - 1
     if key.reference:
-        table = torch.tensor(RGB[INDEX["table"]], dtype=torch.float32) / 127.5 - 1
+        table = torch.tensor(seen[-1], dtype=torch.float32) / 127.5 - 1
         rgb = torch.cat([rgb, table.expand_as(rgb)], dim=-1)
     with torch.no_grad():
         p = torch.sigmoid(key.read(key.pixel(rgb * key.gain)))
@@ -127,6 +131,8 @@ def main() -> None:
                     help="none: only read the --checkpoints' keys")
     ap.add_argument("--gains", nargs="+", type=float, default=[1.0, 8.0])
     ap.add_argument("--checkpoints", nargs="*", default=[], help="models whose colour keys to read as well")
+    ap.add_argument("--setups", nargs="+", default=["default"], choices=sorted(SETUPS),
+                    help="the set-ups' appearance (light, tint, haze) under which the checkpoints' keys are read")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", type=Path, default=None)
     args = ap.parse_args()
@@ -142,9 +148,11 @@ def main() -> None:
     report = {"scenes": args.scenes, "steps": args.steps, "lr": args.lr, "batch": args.batch, "seed": args.seed,
               "colours": list(COLOURS), "fitted": {}, "checkpoints": {}}
     for path, key in models:
-        read = palette_read(key)
-        report["checkpoints"][path] = {"palette": read, "summary": summary(read)}
-        print(table(f"checkpoint {path}", read))
+        for name in args.setups:
+            read = palette_read(key, SETUPS[name])
+            label = path if name == "default" else f"{path}, {name} set-up"
+            report["checkpoints"][label] = {"palette": read, "summary": summary(read)}
+            print(table(f"checkpoint {label}", read))
     if args.variants:
         t0 = time.time()
         images, points, named = frames(args.scenes, args.seed)
