@@ -3,6 +3,7 @@ look-alike differs only in the cell's attribute, prompts are sentences of the gr
 checkpoint that confuses two colours is reported as confusing them."""
 
 import json
+import re
 from collections import Counter
 
 import numpy as np
@@ -457,3 +458,18 @@ def test_lookalike_crowds_hold_a_same_coloured_other_kind_beside_a_target_named_
     assert broad_mix("lookalike_pairs").distractor_pairs and broad_mix("lookalike_pairs").lookalike_share == 1.0
     with pytest.raises(ValueError, match="lookalike_share"):
         BroadMix(lookalike_share=1.2)
+
+
+def test_lookalike_pairs_sides_draws_twice_the_side_scenes():
+    from delock.suites.tabletop.generalize import contrast_scene
+    from delock.suites.tabletop.pretrain import broad_mix
+
+    def side_share(name):
+        mix = broad_mix(name)
+        scenes = [contrast_scene(np.random.default_rng(s), 0, mix.contrast_weights, distractor_pairs=mix.distractor_pairs,
+                                 lookalike_share=mix.lookalike_share) for s in range(1500)]
+        return np.mean([bool(re.search(r"\b(left|right)\b", s.prompt)) for s in scenes])  # only side cells name a side
+
+    base, sides = side_share("lookalike_pairs"), side_share("lookalike_pairs_sides")
+    assert 0.05 < base < 0.11 and 0.12 < sides < 0.20  # 0.08 and 0.16 of the contrast scenes
+    assert broad_mix("lookalike_pairs_sides").distractor_pairs and broad_mix("lookalike_pairs_sides").lookalike_share == 1.0

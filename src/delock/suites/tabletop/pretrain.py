@@ -145,6 +145,12 @@ BROAD_MIXES: Mapping[str, BroadMix] = MappingProxyType({
     "lookalike_pairs": BroadMix(bare_share=0.6, place_max_objects=5, lookalike_share=1.0, distractor_pairs=True,
                                 contrast_weights={"colour": 0.2, "kind": 0.4, "side": 0.08, "height": 0.02, "order": 0.05,
                                                   "label": 0.15, "distractors": 0.1}),
+    # lookalike_pairs with twice the side scenes (from the kind ones, all at the bar): the one
+    # held-out cell v7gs left is the banana on the left, its first close a blend of the two bananas'
+    # places, so "left" and "right" are to be bound over more kinds
+    "lookalike_pairs_sides": BroadMix(bare_share=0.6, place_max_objects=5, lookalike_share=1.0, distractor_pairs=True,
+                                      contrast_weights={"colour": 0.2, "kind": 0.32, "side": 0.16, "height": 0.02,
+                                                        "order": 0.05, "label": 0.15, "distractors": 0.1}),
     # a stage-1 mix: colour keeps most of its uniform share (v7f, shapes from scratch, lost 40 colour
     # cells) while colourable kinds are named bare beside same-colour look-alikes from the start
     "colour_kinds": BroadMix(bare_share=0.6, place_max_objects=5, contrast_weights={
