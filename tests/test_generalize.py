@@ -473,3 +473,17 @@ def test_lookalike_pairs_sides_draws_twice_the_side_scenes():
     base, sides = side_share("lookalike_pairs"), side_share("lookalike_pairs_sides")
     assert 0.05 < base < 0.11 and 0.12 < sides < 0.20  # 0.08 and 0.16 of the contrast scenes
     assert broad_mix("lookalike_pairs_sides").distractor_pairs and broad_mix("lookalike_pairs_sides").lookalike_share == 1.0
+
+
+def test_lookalike_pairs_labels_draws_twice_the_door_label_scenes():
+    from delock.suites.tabletop.generalize import contrast_scene
+    from delock.suites.tabletop.pretrain import broad_mix
+
+    def label_share(name):
+        mix = broad_mix(name)
+        scenes = [contrast_scene(np.random.default_rng(s), 0, mix.contrast_weights, distractor_pairs=mix.distractor_pairs,
+                                 lookalike_share=mix.lookalike_share) for s in range(1500)]
+        return np.mean([s.prompt.startswith("open door labeled") for s in scenes])  # only label cells open a labelled door
+
+    base, labels = label_share("lookalike_pairs"), label_share("lookalike_pairs_labels")
+    assert 0.11 < base < 0.19 and 0.25 < labels < 0.35  # 0.15 and 0.3 of the contrast scenes
