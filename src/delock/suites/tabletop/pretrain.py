@@ -156,6 +156,11 @@ BROAD_MIXES: Mapping[str, BroadMix] = MappingProxyType({
     "lookalike_pairs_labels": BroadMix(bare_share=0.6, place_max_objects=5, lookalike_share=1.0, distractor_pairs=True,
                                        contrast_weights={"colour": 0.2, "kind": 0.25, "side": 0.08, "height": 0.02,
                                                          "order": 0.05, "label": 0.3, "distractors": 0.1}),
+    # both: twice the door-label scenes (v7gl: every label cell at the bar) and twice the side ones
+    # (the banana on the left, the one held-out cell v7gl left), from the kind ones
+    "lookalike_pairs_labels_sides": BroadMix(bare_share=0.6, place_max_objects=5, lookalike_share=1.0, distractor_pairs=True,
+                                             contrast_weights={"colour": 0.2, "kind": 0.17, "side": 0.16, "height": 0.02,
+                                                               "order": 0.05, "label": 0.3, "distractors": 0.1}),
     # a stage-1 mix: colour keeps most of its uniform share (v7f, shapes from scratch, lost 40 colour
     # cells) while colourable kinds are named bare beside same-colour look-alikes from the start
     "colour_kinds": BroadMix(bare_share=0.6, place_max_objects=5, contrast_weights={
