@@ -100,7 +100,7 @@ def palette_read(key: ColourKey, setup: Setup = SETUPS["default"]) -> dict[str, 
         table = torch.tensor(seen[-1], dtype=torch.float32) / 127.5 - 1
         rgb = torch.cat([rgb, table.expand_as(rgb)], dim=-1)
     with torch.no_grad():
-        p = torch.sigmoid(key.read(key.pixel(rgb * key.gain)))
+        p = torch.sigmoid(key.block_logits(rgb))
     return {n: [round(float(v), 3) for v in row] for n, row in zip(READ, p)}
 
 

@@ -175,6 +175,11 @@ class ColourKey(nn.Module):
         self.pixel = nn.Sequential(nn.Linear(6 if reference else 3, hidden), nn.SiLU())
         self.read = nn.Linear(hidden, colours)
 
+    def block_logits(self, blocks: Tensor) -> Tensor:
+        """(..., 3 or 6) block colours in [-1, 1] (with the image's mean colour, for a reference key)
+        -> (..., colours): each block's logit per colour word, the gain applied."""
+        return self.read(self.pixel(blocks * self.gain if self.gain != 1.0 else blocks))
+
     def forward(self, pixels: Tensor, cells: int) -> Tensor:
         """(N, 3, H, W) in [-1, 1] -> (N, cells², colours), cells row-major (the tokens' order)."""
         n, _, rows, side = pixels.shape
@@ -186,7 +191,7 @@ class ColourKey(nn.Module):
         blocks = pixels.permute(0, 2, 3, 1)  # (N, H, W, 3)
         if self.reference:  # the image's mean colour beside each block's
             blocks = torch.cat([blocks, pixels.mean((2, 3))[:, None, None, :].expand_as(blocks)], dim=-1)
-        logits = self.read(self.pixel(blocks * self.gain if self.gain != 1.0 else blocks))  # (N, H, W, colours)
+        logits = self.block_logits(blocks)  # (N, H, W, colours)
         cell = logits.reshape(n, cells, k, cells, k, -1).amax((2, 4))  # (N, cells, cells, colours)
         return cell.reshape(n, cells * cells, -1)
 
