@@ -489,3 +489,34 @@ def test_lookalike_pairs_labels_draws_twice_the_door_label_scenes():
     base, labels = label_share("lookalike_pairs"), label_share("lookalike_pairs_labels")
     assert 0.11 < base < 0.19 and 0.25 < labels < 0.35  # 0.15 and 0.3 of the contrast scenes
     assert 0.25 < label_share("lookalike_pairs_labels_sides") < 0.35
+
+
+def test_held_out_mirrors_add_the_prompt_held_out_mirrors_and_never_name_the_held_out_side():
+    from delock.suites.tabletop.env import _seed_rng
+    from delock.suites.tabletop.generalize import mirror, shows_held_out, training_cells
+    from delock.suites.tabletop.pretrain import broad_mix, pretrain_scene
+
+    strict, wide = {c.name for c in training_cells()}, {c.name for c in training_cells(mirrors=True)}
+    added = wide - strict
+    assert strict < wide and "side:banana/objects:right>left" in added and "side:bowl/plates:left>right" in added
+    assert all(n.split(":")[0] in ("side", "order") for n in added)  # a held-out colour's mirror shows it: never
+    assert {mirror(c).name for c in cells() if c.name in added} <= {c.name for c in cells() if c.held_out}
+
+    def two_bananas(sc):
+        return sum(o.kind == "banana" for o in sc.objects) == 2 and re.search(r"\b(left|right) banana\b", sc.prompt)
+
+    only_sides = {"side": 1.0}
+    from delock.suites.tabletop.generalize import contrast_scene
+    for flag in (False, True):
+        pairs = [[contrast_scene(_seed_rng(s), v, only_sides, held_out_mirrors=flag) for v in (0, 1)] for s in range(600)]
+        bananas = [p for p in pairs if two_bananas(p[0]) or two_bananas(p[1])]
+        assert not any(shows_held_out(sc) for p in pairs for sc in p)
+        if not flag:  # before: no pre-training showed two bananas under a side word (the test can fail)
+            assert not bananas
+        else:
+            assert bananas and all(a == b and " right banana " in f" {a.prompt} " for a, b in bananas)
+    # through the pre-training draw: the mix carries the option, the held-out cell stays out
+    mix = broad_mix("lookalike_pairs_labels_sides_mirrors")
+    assert mix.held_out_mirrors and not broad_mix("lookalike_pairs_labels_sides").held_out_mirrors
+    scenes = [pretrain_scene(_seed_rng(s), 0.0, v, contrast=1.0, hold_out=True, mix=mix) for s in range(1500) for v in (0, 1)]
+    assert any(two_bananas(sc) for sc in scenes) and not any(shows_held_out(sc) for sc in scenes)

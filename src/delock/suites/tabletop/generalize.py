@@ -99,16 +99,29 @@ def mirror(cell: Cell) -> Cell:
     return cell if cell.attribute == "distractors" else Cell(cell.attribute, cell.group, cell.other, cell.instructed)
 
 
-def training_cells() -> list[Cell]:
+# Attributes whose held-out compositions a scene shows only through its prompt (`shows_held_out`):
+# a cell whose mirror is held out shows nothing held out while it is instructed itself.
+PROMPT_HELD_OUT: frozenset[str] = frozenset({"side", "order"})
+
+
+def mirror_held_out_by_prompt(cell: Cell) -> bool:
+    """A cell that is not held out whose mirror is, by its prompt alone (the banana on the right
+    beside one on the left): its scene, instructed as itself, shows no held-out composition."""
+    return not cell.held_out and mirror(cell).held_out and cell.attribute in PROMPT_HELD_OUT
+
+
+def training_cells(mirrors: bool = False) -> list[Cell]:
     """The cells a pre-training may draw contrast scenes from: neither the cell nor its mirror is
-    held out (a held-out colour must not even stand beside the instructed thing)."""
-    return [c for c in cells() if not c.held_out and not mirror(c).held_out]
+    held out (a held-out colour must not even stand beside the instructed thing). With `mirrors`
+    also the cells whose mirror is held out by its prompt alone (`mirror_held_out_by_prompt`):
+    their contrast scenes instruct them under both variants, never the mirror."""
+    return [c for c in cells() if not c.held_out and (not mirror(c).held_out or mirrors and mirror_held_out_by_prompt(c))]
 
 
-@lru_cache(maxsize=1)
-def _training_pool() -> tuple[tuple[Cell, ...], dict[str, tuple[Cell, ...]]]:
+@lru_cache(maxsize=2)
+def _training_pool(mirrors: bool = False) -> tuple[tuple[Cell, ...], dict[str, tuple[Cell, ...]]]:
     """The training cells, and them by attribute (built once: every contrast scene draws from them)."""
-    pool = tuple(training_cells())
+    pool = tuple(training_cells(mirrors))
     return pool, {a: tuple(c for c in pool if c.attribute == a) for a in ATTRIBUTES}
 
 
@@ -160,14 +173,16 @@ def _focus_table(focus: tuple[tuple[str, float], ...]) -> tuple[tuple[Cell, ...]
 
 
 def draw_training_cell(rng: np.random.Generator, weights: Mapping[str, float] | None = None,
-                       focus: tuple[tuple[str, float], ...] = (), focus_share: float = 0.0) -> Cell:
+                       focus: tuple[tuple[str, float], ...] = (), focus_share: float = 0.0,
+                       mirrors: bool = False) -> Cell:
     """A random training cell: uniform over all of them, or, with `weights`, an attribute by its
     weight and then a cell uniformly within it. With a `focus` (cell name, weight pairs:
-    `focus_weights`), a share `focus_share` of the draws picks a focus cell by its weight instead."""
+    `focus_weights`), a share `focus_share` of the draws picks a focus cell by its weight instead.
+    `mirrors`: the pool of `training_cells(mirrors=True)`."""
     if focus and rng.random() < focus_share:  # no draw without a focus: earlier data stay as they were
         chosen, p = _focus_table(focus)
         return chosen[int(rng.choice(len(chosen), p=p))]
-    pool, by_attribute = _training_pool()
+    pool, by_attribute = _training_pool(mirrors)
     if weights is None:
         return pool[int(rng.integers(len(pool)))]
     names = [a for a in ATTRIBUTES if weights.get(a, 0) > 0 and by_attribute[a]]
@@ -179,7 +194,8 @@ def draw_training_cell(rng: np.random.Generator, weights: Mapping[str, float] | 
 def contrast_scene(rng: np.random.Generator, variant: int = 0, weights: Mapping[str, float] | None = None,
                    focus: tuple[tuple[str, float], ...] = (), focus_share: float = 0.0,
                    distractor_pairs: bool = False, kind_colour_share: float = 0.0,
-                   conjunction_share: float = 0.0, lookalike_share: float = 0.0) -> Scene:
+                   conjunction_share: float = 0.0, lookalike_share: float = 0.0,
+                   held_out_mirrors: bool = False) -> Scene:
     """A pre-training scene of a random training cell (`draw_training_cell`); odd variants instruct
     the look-alike instead (its mirror cell draws the same layout: a contrast pair, only the words
     tell the two apart). A distractor cell is its own mirror, so its variants are one scene twice;
@@ -188,10 +204,12 @@ def contrast_scene(rng: np.random.Generator, variant: int = 0, weights: Mapping[
     that share of its scenes names the colour too ("red ball" beside a red cup: the colour word
     true of both, only the kind word tells them apart; both variants draw the same choice). With
     `conjunction_share` that share of kind-cell scenes is a `conjunction_scene` instead; with
-    `lookalike_share` that share of distractor-cell scenes a `lookalike_crowd_scene`."""
+    `lookalike_share` that share of distractor-cell scenes a `lookalike_crowd_scene`. With
+    `held_out_mirrors` the cells whose mirror is held out by its prompt alone are drawn too, each
+    instructed under both variants (one scene twice, as a distractor cell without pairs)."""
     for _ in range(100):  # a kind or distractor cell may draw a held-out kind × colour: draw again
-        cell = draw_training_cell(rng, weights, focus, focus_share)
-        instructed = mirror(cell) if variant % 2 else cell
+        cell = draw_training_cell(rng, weights, focus, focus_share, held_out_mirrors)
+        instructed = mirror(cell) if variant % 2 and not mirror(cell).held_out else cell
         # no draw at 0: earlier pre-training data stay as they were
         if conjunction_share > 0 and cell.attribute == "kind" and rng.random() < conjunction_share:
             scene = conjunction_scene(instructed, rng)

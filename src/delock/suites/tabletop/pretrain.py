@@ -54,6 +54,9 @@ class BroadMix:
     lookalike_share: the share of distractor-cell contrast scenes drawn as
         `generalize.lookalike_crowd_scene` (a same-coloured other kind among the distractors, the
         target named by colour and kind, as every crowd names it): 0 draws none, as up to v7zt.
+    held_out_mirrors: contrast scenes also of the cells whose mirror is held out by its prompt
+        alone (`generalize.mirror_held_out_by_prompt`: the banana on the right beside one on the
+        left, instructed as itself under both variants); False leaves them out, as up to v7ba.
     """
 
     bare_share: float = 0.3
@@ -63,6 +66,7 @@ class BroadMix:
     kind_colour_share: float = 0.0
     conjunction_share: float = 0.0
     lookalike_share: float = 0.0
+    held_out_mirrors: bool = False
 
     def __post_init__(self) -> None:
         from delock.suites.tabletop.generalize import ATTRIBUTES, MAX_DISTRACTORS
@@ -161,6 +165,14 @@ BROAD_MIXES: Mapping[str, BroadMix] = MappingProxyType({
     "lookalike_pairs_labels_sides": BroadMix(bare_share=0.6, place_max_objects=5, lookalike_share=1.0, distractor_pairs=True,
                                              contrast_weights={"colour": 0.2, "kind": 0.17, "side": 0.16, "height": 0.02,
                                                                "order": 0.05, "label": 0.3, "distractors": 0.1}),
+    # lookalike_pairs_labels_sides with the mirrors of the prompt-held-out cells: no pre-training
+    # before it showed two bananas side by side (both banana/objects side cells were left out as
+    # the other's mirror), and the banana on the left, held out, was the one validation cell v7gl
+    # and v7gs left; the banana on the right (not held out) is shown, the left one still never
+    "lookalike_pairs_labels_sides_mirrors": BroadMix(
+        bare_share=0.6, place_max_objects=5, lookalike_share=1.0, distractor_pairs=True, held_out_mirrors=True,
+        contrast_weights={"colour": 0.2, "kind": 0.17, "side": 0.16, "height": 0.02, "order": 0.05, "label": 0.3,
+                          "distractors": 0.1}),
     # a stage-1 mix: colour keeps most of its uniform share (v7f, shapes from scratch, lost 40 colour
     # cells) while colourable kinds are named bare beside same-colour look-alikes from the start
     "colour_kinds": BroadMix(bare_share=0.6, place_max_objects=5, contrast_weights={
@@ -332,7 +344,8 @@ def _draw(rng: np.random.Generator, task_mix: float, variant: int, contrast: flo
         from delock.suites.tabletop.generalize import contrast_scene
 
         return contrast_scene(rng, variant, mix.contrast_weights, focus, focus_share, mix.distractor_pairs,
-                              mix.kind_colour_share, mix.conjunction_share, mix.lookalike_share)
+                              mix.kind_colour_share, mix.conjunction_share, mix.lookalike_share,
+                              mix.held_out_mirrors)
     names = list(FAMILIES)
     weights = np.array([FAMILIES[n][1] for n in names])
     name = names[int(rng.choice(len(names), p=weights / weights.sum()))]
