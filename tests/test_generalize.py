@@ -520,3 +520,35 @@ def test_held_out_mirrors_add_the_prompt_held_out_mirrors_and_never_name_the_hel
     assert mix.held_out_mirrors and not broad_mix("lookalike_pairs_labels_sides").held_out_mirrors
     scenes = [pretrain_scene(_seed_rng(s), 0.0, v, contrast=1.0, hold_out=True, mix=mix) for s in range(1500) for v in (0, 1)]
     assert any(two_bananas(sc) for sc in scenes) and not any(shows_held_out(sc) for sc in scenes)
+
+
+def test_hold_out_scenes_leave_no_scene_whose_other_instruction_answers_a_held_out_one(monkeypatch):
+    from delock.suites.tabletop.config import SuiteConfig
+    from delock.suites.tabletop.env import _seed_rng
+    from delock.suites.tabletop.generalize import shows_held_out
+    from delock.suites.tabletop.pretrain import pretrain_scene, spatial_object_family
+
+    def two_bananas_under_a_side(sc):
+        return sum(o.kind == "banana" for o in sc.objects) == 2 and re.search(r"\b(left|right) banana\b", sc.prompt)
+
+    import delock.suites.tabletop.pretrain as pt
+
+    # the broad draw restricted to the spatial-object family: its scenes of two bananas are the ones
+    # whose left-banana instruction is held out
+    monkeypatch.setattr(pt, "FAMILIES", {"spatial_object": (spatial_object_family, 1.0)})
+    per_variant = [[pretrain_scene(_seed_rng(s), 0.0, v, hold_out=True) for v in (0, 1)] for s in range(1500)]
+    whole = [[pretrain_scene(_seed_rng(s), 0.0, v, hold_out=True, scene_variants=2) for v in (0, 1)] for s in range(1500)]
+    # before: the banana on the right, the only one of two ever instructed, stayed (the test can fail)
+    assert any(two_bananas_under_a_side(sc) for pair in per_variant for sc in pair)
+    assert not any(two_bananas_under_a_side(sc) for pair in whole for sc in pair)
+    assert not any(shows_held_out(sc) for pair in whole for sc in pair)
+    for a, b in whole:  # a scene's two instructions still share its layout
+        assert [(o.kind, o.colour, o.pos) for o in a.objects] == [(o.kind, o.colour, o.pos) for o in b.objects]
+    # a scene without a held-out instruction is drawn as before, byte for byte (the bananas' tenth
+    # of the family's scenes is what changes)
+    clean = [(p, w) for p, w in zip(per_variant, whole) if not any(sum(o.kind == "banana" for o in sc.objects) == 2 for sc in p)]
+    assert len(clean) > 0.85 * len(whole) and all(p == w for p, w in clean)
+    with pytest.raises(ValueError, match="scene_variants"):
+        pretrain_scene(_seed_rng(0), 0.5, 0, hold_out=True, scene_variants=-1)
+    with pytest.raises(ValueError, match="--hold-out --hold-out-scenes"):
+        SuiteConfig(pretrain_hold_out_scenes=True)

@@ -50,7 +50,7 @@ from delock.train import TrainConfig, plot_loss_curve, train
 # option in its `pretrain_options` refuses a value other than the default).
 SUITE_OPTION_DEFAULTS = {"instructions_per_scene": 1, "recovery_share": 0.0, "grip_timing": "arrive",
                          "landing_speed": 1.0,
-                         "contrast_share": 0.0, "hold_out": False, "broad_mix": "base", "setup_range": None,
+                         "contrast_share": 0.0, "hold_out": False, "hold_out_scenes": False, "broad_mix": "base", "setup_range": None,
                          "contrast_focus": None, "contrast_focus_share": 0.5}
 
 
@@ -138,6 +138,8 @@ class PretrainConfig:
     # scene, held-out cells excluded)
     contrast_share: float = 0.0
     hold_out: bool = False         # tabletop: scenes showing a held-out composition are drawn again
+    # tabletop, with hold_out: a scene drawn again when any of its instructions shows one (SuiteConfig)
+    hold_out_scenes: bool = False
     # tabletop: `delock generalize` reports (generalize.json, validation seeds); a share `contrast_focus_share`
     # of the contrast scenes draws their training cells by their misses, summed over the reports (held-out
     # cells never; model card "Look-alikes")

@@ -47,6 +47,10 @@ class SuiteConfig:
         nothing, so data generated before this option existed stay byte-identical.
     pretrain_hold_out: redraw every pre-training scene that shows a declared held-out
         composition (`generalize.HELD_OUT`), so `delock generalize` tests them unseen.
+    pretrain_hold_out_scenes: with `pretrain_hold_out`, redraw a scene when any of its
+        `pretrain_instructions` shows one, not only the instruction being recorded: otherwise a
+        scene whose other instruction answers the held-out one stays (the banana on the right, the
+        only one of two bananas ever instructed). False: as every generalist up to v7gl.
     pretrain_mix: how the broad scenes are drawn, a name of `pretrain.BROAD_MIXES` ("base": as
         every generalist up to v6 saw them).
     pretrain_focus: contrast cells drawn more often, (cell name, weight) pairs, or the path(s) of
@@ -73,6 +77,7 @@ class SuiteConfig:
     landing_speed: float = 1.0
     pretrain_contrast: float = 0.0
     pretrain_hold_out: bool = False
+    pretrain_hold_out_scenes: bool = False
     pretrain_mix: str = "base"
     pretrain_focus: tuple[tuple[str, float], ...] = ()
     pretrain_focus_share: float = 0.5
@@ -114,6 +119,8 @@ class SuiteConfig:
         if not 0.0 <= self.pretrain_contrast <= 1.0:
             raise ValueError(f"pretrain_contrast must be in [0, 1], got {self.pretrain_contrast!r}")
         self._resolve_focus()
+        if self.pretrain_hold_out_scenes and not self.pretrain_hold_out:
+            raise ValueError("pretrain_hold_out_scenes extends pretrain_hold_out: set both (--hold-out --hold-out-scenes)")
         if self.grip_timing not in GRIP_TIMINGS:
             raise ValueError(f"grip_timing must be one of {GRIP_TIMINGS}, got {self.grip_timing!r}")
         if not 0.2 <= self.landing_speed <= 1.0:

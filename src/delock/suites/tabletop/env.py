@@ -209,7 +209,8 @@ class TabletopEnv:
                 scenes.append(pretrain_scene(_seed_rng(scene_seed), self.config.pretrain_task_mix, variant,
                                              self.config.pretrain_contrast, self.config.pretrain_hold_out,
                                              broad_mix(self.config.pretrain_mix), self.config.pretrain_focus,
-                                             self.config.pretrain_focus_share))
+                                             self.config.pretrain_focus_share,
+                                             self.config.pretrain_instructions if self.config.pretrain_hold_out_scenes else 0))
                 if drawn:  # from its own stream: a scene's instruction variants share it
                     setups.append(self.config.pretrain_setups.draw(np.random.default_rng([scene_seed, 0x5E7])))
             else:

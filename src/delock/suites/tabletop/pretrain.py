@@ -310,7 +310,7 @@ FAMILIES = {
 
 def pretrain_scene(rng: np.random.Generator, task_mix: float, variant: int = 0, contrast: float = 0.0,
                    hold_out: bool = False, mix: BroadMix = BASE_MIX, focus: tuple[tuple[str, float], ...] = (),
-                   focus_share: float = 0.0) -> Scene:
+                   focus_share: float = 0.0, scene_variants: int = 0) -> Scene:
     """One pre-training scene: a benchmark scene with a random prompt, or a broad family.
 
     `variant` rotates the instruction among the scene's candidates (see the module docstring).
@@ -318,17 +318,37 @@ def pretrain_scene(rng: np.random.Generator, task_mix: float, variant: int = 0, 
     (`generalize.contrast_scene`: a look-alike that differs only in one attribute). `hold_out`:
     a scene that shows a held-out composition (`generalize.HELD_OUT`) is drawn again. `mix`: how
     the broad scenes are drawn (`BROAD_MIXES`). `focus`, `focus_share`: contrast cells drawn more
-    often (`generalize.draw_training_cell`)."""
+    often (`generalize.draw_training_cell`). `scene_variants` (with `hold_out`): the number of
+    instructions the scene is recorded under; a draw is rejected when any of them shows a held-out
+    composition, so no scene keeps the instruction that answers it (two bananas under "right" alone
+    taught that the right one of two bananas is meant). 0 rejects on this variant's instruction
+    alone, as every generalist up to v7gl saw it."""
     if variant < 0:
         raise ValueError(f"variant must be >= 0, got {variant}")
+    if scene_variants < 0:
+        raise ValueError(f"scene_variants must be >= 0, got {scene_variants}")
     if not hold_out:
         return _draw(rng, task_mix, variant, contrast, mix, focus, focus_share)
     from delock.suites.tabletop.generalize import shows_held_out
 
     for _ in range(100):
-        scene = _draw(rng, task_mix, variant, contrast, mix, focus, focus_share)
-        if not shows_held_out(scene):
+        if not scene_variants:
+            scene = _draw(rng, task_mix, variant, contrast, mix, focus, focus_share)
+            if not shows_held_out(scene):
+                return scene
+            continue
+        # every instruction of the scene drawn from the same state, so they share its layout; the
+        # next attempt starts where the first instruction's draw left off, whichever variant this is
+        start, after_first, scene, rejected = rng.bit_generator.state, None, None, False
+        for v in sorted(set(range(scene_variants)) | {variant}):
+            rng.bit_generator.state = start
+            drawn = _draw(rng, task_mix, v, contrast, mix, focus, focus_share)
+            after_first = after_first or rng.bit_generator.state
+            rejected = rejected or shows_held_out(drawn)
+            scene = drawn if v == variant else scene
+        if not rejected:
             return scene
+        rng.bit_generator.state = after_first
     raise RuntimeError("100 pre-training scenes in a row showed a held-out composition")
 
 

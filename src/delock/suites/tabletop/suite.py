@@ -13,7 +13,8 @@ from delock.suites.tabletop.setup import DEFAULT, Setup, get_setup
 PRETRAIN_OPTIONS = {"instructions_per_scene": "pretrain_instructions", "recovery_share": "pretrain_recovery",
                     "grip_timing": "grip_timing", "landing_speed": "landing_speed",
                     "contrast_share": "pretrain_contrast",
-                    "hold_out": "pretrain_hold_out", "broad_mix": "pretrain_mix", "setup_range": "pretrain_setups",
+                    "hold_out": "pretrain_hold_out", "hold_out_scenes": "pretrain_hold_out_scenes",
+                    "broad_mix": "pretrain_mix", "setup_range": "pretrain_setups",
                     "contrast_focus": "pretrain_focus", "contrast_focus_share": "pretrain_focus_share"}
 
 
