@@ -489,6 +489,7 @@ def test_lookalike_pairs_labels_draws_twice_the_door_label_scenes():
     base, labels = label_share("lookalike_pairs"), label_share("lookalike_pairs_labels")
     assert 0.11 < base < 0.19 and 0.25 < labels < 0.35  # 0.15 and 0.3 of the contrast scenes
     assert 0.25 < label_share("lookalike_pairs_labels_sides") < 0.35
+    assert 0.35 < label_share("lookalike_pairs_labels_heavy") < 0.45
 
 
 def test_held_out_mirrors_add_the_prompt_held_out_mirrors_and_never_name_the_held_out_side():

@@ -160,6 +160,12 @@ BROAD_MIXES: Mapping[str, BroadMix] = MappingProxyType({
     "lookalike_pairs_labels": BroadMix(bare_share=0.6, place_max_objects=5, lookalike_share=1.0, distractor_pairs=True,
                                        contrast_weights={"colour": 0.2, "kind": 0.25, "side": 0.08, "height": 0.02,
                                                          "order": 0.05, "label": 0.3, "distractors": 0.1}),
+    # lookalike_pairs_labels with a third more door-label scenes (from colour and kind): v7gu (v7gl's
+    # recipe with --hold-out-scenes) put every held-out cell at the bar but one label cell at 80,
+    # its failures opening no door
+    "lookalike_pairs_labels_heavy": BroadMix(bare_share=0.6, place_max_objects=5, lookalike_share=1.0, distractor_pairs=True,
+                                             contrast_weights={"colour": 0.15, "kind": 0.2, "side": 0.08, "height": 0.02,
+                                                               "order": 0.05, "label": 0.4, "distractors": 0.1}),
     # both: twice the door-label scenes (v7gl: every label cell at the bar) and twice the side ones
     # (the banana on the left, the one held-out cell v7gl left), from the kind ones
     "lookalike_pairs_labels_sides": BroadMix(bare_share=0.6, place_max_objects=5, lookalike_share=1.0, distractor_pairs=True,
