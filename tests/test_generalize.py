@@ -69,7 +69,9 @@ def test_the_scripted_expert_solves_every_cell():
 
 
 def _confused_generalist(out):
-    """The shipped generalist with the word "red" embedded as "green": it cannot tell them apart."""
+    """The shipped generalist with the word "red" embedded as "green", and, where a colour key reads
+    the colour words off the pixels (`TinyVLAConfig.colour_key`), the key's "red" read-out made its
+    "green" one: it cannot tell them apart."""
     from delock.backends.tiny import TinyVLA
     from delock.backends.tiny.generalist import GENERALIST
 
@@ -78,6 +80,10 @@ def _confused_generalist(out):
     with torch.no_grad():
         table = model.prefix.token_embed.weight
         table[index["red"]] = table[index["green"]]
+        if model.cfg.colour_key:
+            read = model.prefix.word_gate.colour_key.read
+            red, green = model.cfg.colour_words.index("red"), model.cfg.colour_words.index("green")
+            read.weight[red], read.bias[red] = read.weight[green].clone(), read.bias[green].clone()
     model.save_pretrained(out)
     (out / "metadata.json").write_text((GENERALIST / "metadata.json").read_text())
     return out
