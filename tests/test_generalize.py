@@ -479,6 +479,7 @@ def test_lookalike_pairs_sides_draws_twice_the_side_scenes():
     base, sides = side_share("lookalike_pairs"), side_share("lookalike_pairs_sides")
     assert 0.05 < base < 0.11 and 0.12 < sides < 0.20  # 0.08 and 0.16 of the contrast scenes
     assert 0.12 < side_share("lookalike_pairs_labels_sides") < 0.20
+    assert 0.12 < side_share("lookalike_pairs_labels_heavy_sides") < 0.20
     assert broad_mix("lookalike_pairs_sides").distractor_pairs and broad_mix("lookalike_pairs_sides").lookalike_share == 1.0
 
 
@@ -496,6 +497,7 @@ def test_lookalike_pairs_labels_draws_twice_the_door_label_scenes():
     assert 0.11 < base < 0.19 and 0.25 < labels < 0.35  # 0.15 and 0.3 of the contrast scenes
     assert 0.25 < label_share("lookalike_pairs_labels_sides") < 0.35
     assert 0.35 < label_share("lookalike_pairs_labels_heavy") < 0.45
+    assert 0.35 < label_share("lookalike_pairs_labels_heavy_sides") < 0.45
 
 
 def test_held_out_mirrors_add_the_prompt_held_out_mirrors_and_never_name_the_held_out_side():

@@ -166,6 +166,12 @@ BROAD_MIXES: Mapping[str, BroadMix] = MappingProxyType({
     "lookalike_pairs_labels_heavy": BroadMix(bare_share=0.6, place_max_objects=5, lookalike_share=1.0, distractor_pairs=True,
                                              contrast_weights={"colour": 0.15, "kind": 0.2, "side": 0.08, "height": 0.02,
                                                                "order": 0.05, "label": 0.4, "distractors": 0.1}),
+    # lookalike_pairs_labels_heavy with twice the side scenes (from kind): under --hold-out-scenes
+    # both banana sides are carried by the side words alone (v7gv: 85 and 78)
+    "lookalike_pairs_labels_heavy_sides": BroadMix(
+        bare_share=0.6, place_max_objects=5, lookalike_share=1.0, distractor_pairs=True,
+        contrast_weights={"colour": 0.15, "kind": 0.12, "side": 0.16, "height": 0.02, "order": 0.05, "label": 0.4,
+                          "distractors": 0.1}),
     # both: twice the door-label scenes (v7gl: every label cell at the bar) and twice the side ones
     # (the banana on the left, the one held-out cell v7gl left), from the kind ones
     "lookalike_pairs_labels_sides": BroadMix(bare_share=0.6, place_max_objects=5, lookalike_share=1.0, distractor_pairs=True,
