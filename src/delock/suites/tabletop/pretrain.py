@@ -162,7 +162,7 @@ BROAD_MIXES: Mapping[str, BroadMix] = MappingProxyType({
                                                          "order": 0.05, "label": 0.3, "distractors": 0.1}),
     # lookalike_pairs_labels with a third more door-label scenes (from colour and kind): v7gu (v7gl's
     # recipe with --hold-out-scenes) put every held-out cell at the bar but one label cell at 80,
-    # its failures opening no door
+    # its failures opening no door; v7gv: every label cell at the bar (model card "Two bananas")
     "lookalike_pairs_labels_heavy": BroadMix(bare_share=0.6, place_max_objects=5, lookalike_share=1.0, distractor_pairs=True,
                                              contrast_weights={"colour": 0.15, "kind": 0.2, "side": 0.08, "height": 0.02,
                                                                "order": 0.05, "label": 0.4, "distractors": 0.1}),
@@ -177,10 +177,11 @@ BROAD_MIXES: Mapping[str, BroadMix] = MappingProxyType({
     "lookalike_pairs_labels_sides": BroadMix(bare_share=0.6, place_max_objects=5, lookalike_share=1.0, distractor_pairs=True,
                                              contrast_weights={"colour": 0.2, "kind": 0.17, "side": 0.16, "height": 0.02,
                                                                "order": 0.05, "label": 0.3, "distractors": 0.1}),
-    # lookalike_pairs_labels_sides with the mirrors of the prompt-held-out cells: no pre-training
-    # before it showed two bananas side by side (both banana/objects side cells were left out as
-    # the other's mirror), and the banana on the left, held out, was the one validation cell v7gl
-    # and v7gs left; the banana on the right (not held out) is shown, the left one still never
+    # lookalike_pairs_labels_sides with the mirrors of the prompt-held-out cells: the contrast pool
+    # left both banana/objects side cells out as each other's mirror, and the banana on the left,
+    # held out, was the one validation cell v7gl and v7gs left; the banana on the right (not held
+    # out) is shown, the left one still never. v7bm: no gain, the broad spatial scenes already
+    # showed the right one only (model card "Two bananas")
     "lookalike_pairs_labels_sides_mirrors": BroadMix(
         bare_share=0.6, place_max_objects=5, lookalike_share=1.0, distractor_pairs=True, held_out_mirrors=True,
         contrast_weights={"colour": 0.2, "kind": 0.17, "side": 0.16, "height": 0.02, "order": 0.05, "label": 0.3,
