@@ -529,6 +529,15 @@ def test_held_out_mirrors_add_the_prompt_held_out_mirrors_and_never_name_the_hel
     assert mix.held_out_mirrors and not broad_mix("lookalike_pairs_labels_sides").held_out_mirrors
     scenes = [pretrain_scene(_seed_rng(s), 0.0, v, contrast=1.0, hold_out=True, mix=mix) for s in range(1500) for v in (0, 1)]
     assert any(two_bananas(sc) for sc in scenes) and not any(shows_held_out(sc) for sc in scenes)
+    # under --hold-out-scenes too (every instruction of a scene checked): the mirror's scenes stay,
+    # the same scene under both instructions, named "right" under both
+    heavy = broad_mix("lookalike_pairs_labels_heavy_mirrors")
+    assert heavy.held_out_mirrors and heavy.contrast_weights == broad_mix("lookalike_pairs_labels_heavy").contrast_weights
+    whole = [[pretrain_scene(_seed_rng(s), 0.0, v, contrast=1.0, hold_out=True, mix=heavy, scene_variants=2)
+              for v in (0, 1)] for s in range(3000)]
+    kept = [p for p in whole if two_bananas(p[0])]
+    assert kept and all(a == b and " right banana " in f" {a.prompt} " for a, b in kept)
+    assert not any(shows_held_out(sc) for p in whole for sc in p)
 
 
 def test_hold_out_scenes_leave_no_scene_whose_other_instruction_answers_a_held_out_one(monkeypatch):

@@ -177,6 +177,14 @@ BROAD_MIXES: Mapping[str, BroadMix] = MappingProxyType({
     "lookalike_pairs_labels_sides": BroadMix(bare_share=0.6, place_max_objects=5, lookalike_share=1.0, distractor_pairs=True,
                                              contrast_weights={"colour": 0.2, "kind": 0.17, "side": 0.16, "height": 0.02,
                                                                "order": 0.05, "label": 0.3, "distractors": 0.1}),
+    # lookalike_pairs_labels_heavy with the mirrors of the prompt-held-out cells: under
+    # --hold-out-scenes no scene shows the banana on the right beside one on the left (v7gv: 78, its
+    # failures closing on nothing beside the named banana), so its contrast scenes come back, each
+    # instructed as itself under both variants, the left one still never named
+    "lookalike_pairs_labels_heavy_mirrors": BroadMix(
+        bare_share=0.6, place_max_objects=5, lookalike_share=1.0, distractor_pairs=True, held_out_mirrors=True,
+        contrast_weights={"colour": 0.15, "kind": 0.2, "side": 0.08, "height": 0.02, "order": 0.05, "label": 0.4,
+                          "distractors": 0.1}),
     # lookalike_pairs_labels_sides with the mirrors of the prompt-held-out cells: the contrast pool
     # left both banana/objects side cells out as each other's mirror, and the banana on the left,
     # held out, was the one validation cell v7gl and v7gs left; the banana on the right (not held
