@@ -147,3 +147,25 @@ def test_clear_errors():
                 dict(wrist_fov=5.0), dict(wrist_ahead=-0.1), dict(pretrain_task_mix=2.0)):
         with pytest.raises(ValueError):
             SuiteConfig(**bad)
+
+
+def test_every_kind_is_drawn_around_its_anchor():
+    """An object's anchor is where the expert grasps it and what its grasp radius is measured
+    from: it lies on the drawn thing, at its pixels' centroid. The banana was drawn 0.14 below
+    its anchor, the anchor in the crescent's hollow (the test failed before the fix)."""
+    from delock.suites.tabletop.shapes import icon_layers, object_shape
+    from delock.suites.tabletop.world import ALL_KINDS, ICONS
+
+    u, v = np.meshgrid(np.linspace(-0.35, 0.35, 351), np.linspace(-0.35, 0.35, 351))
+    for kind, spec in ALL_KINDS.items():
+        shape = object_shape(kind, "red" if spec.colourable else None)
+        drawn = shape(u, v) > 0
+        assert shape(np.zeros(1), np.zeros(1))[0] > 0, f"{kind}: its anchor is not on it"
+        centroid = np.hypot(u[drawn].mean(), v[drawn].mean())
+        assert centroid < 0.06, f"{kind}: drawn {centroid:.3f} from its anchor"
+        assert np.hypot(u[drawn], v[drawn]).max() < spec.radius + 0.1, kind
+    for icon in ICONS:  # a door label is centred where it is placed
+        drawn = np.zeros(u.shape, dtype=bool)
+        for mask, _ in icon_layers(icon, u, v, 0.1, -0.05, 0.5):
+            drawn |= mask
+        assert np.hypot(u[drawn].mean() - 0.1, v[drawn].mean() + 0.05) < 0.03, icon

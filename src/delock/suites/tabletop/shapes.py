@@ -83,8 +83,10 @@ def _object_layers(kind: str, colour: str | None, u, v):
         leaves = [_box(u, v, 0.16, y, 0.06, 0.022) for y in (-0.055, 0.0, 0.055)]
         return [*((m, "carrot_top") for m in leaves), (_poly(u, v, [(-0.21, 0), (0.1, -0.105), (0.1, 0.105)]), "carrot")]
     if kind == "banana":
-        # A crescent: a disc minus a shifted disc, lifted so the anchor sits inside the fruit.
-        w = v + 0.07
+        # A crescent: a disc minus a shifted disc, lifted so the anchor (its grasp point) sits
+        # inside the fruit, on its pixels' centroid as every other kind's does (until v7gy it was
+        # drawn 0.14 below it, the anchor in the crescent's hollow; model card "The banana's anchor")
+        w = v - 0.07
         body = _disc(u, w, 0, 0, 0.2) & ~_disc(u, w, 0, 0.11, 0.17)
         tips = _disc(u, w, -0.165, 0.095, 0.03) | _disc(u, w, 0.165, 0.095, 0.03)
         return [(body, "banana"), (tips & _disc(u, w, 0, 0, 0.21), "banana_tip")]
