@@ -164,8 +164,22 @@ def test_every_kind_is_drawn_around_its_anchor():
         centroid = np.hypot(u[drawn].mean(), v[drawn].mean())
         assert centroid < 0.06, f"{kind}: drawn {centroid:.3f} from its anchor"
         assert np.hypot(u[drawn], v[drawn]).max() < spec.radius + 0.1, kind
-    for icon in ICONS:  # a door label is centred where it is placed
+    for icon in ICONS:  # a door label is centred where it is placed, the banana's as T8 always drew it
         drawn = np.zeros(u.shape, dtype=bool)
         for mask, _ in icon_layers(icon, u, v, 0.1, -0.05, 0.5):
             drawn |= mask
-        assert np.hypot(u[drawn].mean() - 0.1, v[drawn].mean() + 0.05) < 0.03, icon
+        drop = {"banana": 0.14}.get(icon, 0.0) * 0.5
+        assert np.hypot(u[drawn].mean() - 0.1, v[drawn].mean() + 0.05 + drop) < 0.03, icon
+
+
+def test_t8_doors_render_as_every_benchmark_run_saw_them():
+    """The banana object was moved onto its anchor; the banana door label was not (`shapes.ICON_DROP`):
+    T8's frames, expert rollouts of eight seeds, hash as they did before the move (commit 1cb46f8)."""
+    import hashlib
+
+    env, frames = rollout("T8", list(range(8)))
+    digest = hashlib.sha256()
+    for obs in frames:
+        for cam in sorted(obs["images"]):
+            digest.update(np.ascontiguousarray(obs["images"][cam]).tobytes())
+    assert digest.hexdigest()[:16] == "7b6ff09dcf483025"

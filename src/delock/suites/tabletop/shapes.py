@@ -112,9 +112,15 @@ def object_shape(kind: str, colour: str | None) -> Shape:
     return lambda u, v: _paint(u, _object_layers(kind, colour, u, v))
 
 
+# Where a door label's shape sits below its place, in units of its size: the banana label keeps
+# the drawing every benchmark run and shipped generalist has read T8 by (commit ef3aef0 moved the
+# banana object onto its anchor, where it is grasped; a label is read, not grasped).
+ICON_DROP: dict[str, float] = {"banana": 0.14}
+
+
 def icon_layers(icon: str, u, v, cx: float, cy: float, size: float):
-    """A food shape used as a door label, centred at (cx, cy) and scaled by `size`."""
-    return _object_layers(icon, None, (u - cx) / size, (v - cy) / size)
+    """A food shape used as a door label at (cx, cy), scaled by `size` (centred but for `ICON_DROP`)."""
+    return _object_layers(icon, None, (u - cx) / size, (v - cy) / size + ICON_DROP.get(icon, 0.0))
 
 
 def fixture_shape(kind: str) -> Shape:
