@@ -6,7 +6,9 @@ radius is measured from), and in which direction on the table.
 the first step whose gripper closes, offset from the instructed object's anchor in table units
 (+x right, +y away from the robot, as every camera here is placed). A policy that lands on the
 object's drawn pixels rather than its anchor shows a mean offset of the size of the gap between
-the two (`--centroids` prints each kind's gap).
+the two (`--centroids` prints each kind's gap); one that skips the grasp on its way to the place
+closes part of the way toward the fixture (`toward the fixture`: the median share of the line from
+the object to the fixture, 0 at the object, 1 at the fixture).
 
     python experiments/executed_closes.py --checkpoint runs/v7gy-stage2/model \
         --cells "side:banana/objects:left>right" "side:apple/objects:left>right" "kind:same colour:banana>bowl"
@@ -64,16 +66,22 @@ def first_closes(policy, suite, cell, trials: int, split: str, cfg: EvalConfig) 
         goal = int(env.goal[i, 1])
         if goal < 0 or i not in seen["first"]:
             continue
-        rows.append((bool(ok), seen["first"][i] - np.asarray(env.scenes[i].objects[goal].pos)))
+        centre, scene = np.asarray(env.scenes[i].objects[goal].pos), env.scenes[i]
+        offset = seen["first"][i] - centre
+        # how far along the line from the goal to the fixture it goes (0 the goal, 1 the fixture)
+        to = np.asarray(scene.fixtures[0].pos) - centre if scene.fixtures else None
+        along = float(offset @ to / (to @ to)) if to is not None and to @ to > 0 else float("nan")
+        rows.append((bool(ok), offset, along))
     return result.successes, rows
 
 
-def _summary(offsets: list[np.ndarray]) -> dict:
-    if not offsets:
+def _summary(rows: list[tuple[np.ndarray, float]]) -> dict:
+    if not rows:
         return {"n": 0}
-    a = np.asarray(offsets)
+    a, along = np.asarray([o for o, _ in rows]), np.asarray([t for _, t in rows])
     return {"n": len(a), "mean_dx": round(float(a[:, 0].mean()), 3), "mean_dy": round(float(a[:, 1].mean()), 3),
-            "median_distance": round(float(np.median(np.linalg.norm(a, axis=1))), 3)}
+            "median_distance": round(float(np.median(np.linalg.norm(a, axis=1))), 3),
+            "toward_fixture_median": round(float(np.nanmedian(along)), 3) if np.isfinite(along).any() else None}
 
 
 def main() -> None:
@@ -106,11 +114,14 @@ def main() -> None:
     table = {}
     for name in args.cells:
         ok, rows = first_closes(policy, suite, by_name[name], args.trials, args.split, cfg)
-        good, bad = _summary([o for s, o in rows if s]), _summary([o for s, o in rows if not s])
+        good, bad = _summary([(o, t) for s, o, t in rows if s]), _summary([(o, t) for s, o, t in rows if not s])
         table[name] = {"successes": ok, "trials": args.trials, "succeeded": good, "failed": bad}
 
         def cell_text(s):
-            return f"{s['n']} ({s['mean_dx']:+.3f}, {s['mean_dy']:+.3f}; {s['median_distance']:.3f})" if s["n"] else "0"
+            if not s["n"]:
+                return "0"
+            toward = "" if s["toward_fixture_median"] is None else f"; toward the fixture {s['toward_fixture_median']:+.2f}"
+            return f"{s['n']} ({s['mean_dx']:+.3f}, {s['mean_dy']:+.3f}; {s['median_distance']:.3f}{toward})"
         print(f"| `{name}` | {ok}/{args.trials} | {cell_text(good)} | {cell_text(bad)} |", flush=True)
     if args.out:
         record = {"checkpoint": args.checkpoint, "split": args.split, "trials": args.trials, "cells": table,
