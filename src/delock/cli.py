@@ -24,6 +24,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
                    "grounding beyond the benchmark's scenes: every attribute, every value pair, confusion matrices"),
     "serve": ("delock.serve.server:ServeConfig:run", "serve a checkpoint to OpenPI clients (websocket, CPG server-side)"),
     "reproduce": ("delock.reproduce:ReproduceConfig:run", "every recipe on every task: tables, results.json, figures"),
+    "publish": ("delock.publish:PublishConfig:run",
+                "copy a reproduce run's tables, JSON and figures (no checkpoints) into docs/results/<name>, with provenance"),
     "data generate": ("delock.demos:GenerateConfig:run", "write expert demos: --task T2 --episodes 100, or --pretrain N"),
     "data export-lerobot": ("delock.backends.lerobot.data:ExportConfig:run_export",
                             "write a demo dataset as a LeRobotDataset v3 (needs delock[lerobot])"),

@@ -10,6 +10,7 @@ field's default where they lack it (tests/data/legacy_runs/ holds examples).
 from __future__ import annotations
 
 import dataclasses
+import platform
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -181,3 +182,15 @@ def checkpoint_record(path: str | Path) -> RunRecord:
     """The record of a checkpoint (a generalist's model directory); a bare checkpoint without one
     reads as a tabletop generalist with the record's defaults."""
     return read_record(path) if has_record(path) else RunRecord(kind="generalist")
+
+
+def cpu_name() -> str:
+    """The CPU's model name (/proc/cpuinfo's, else the platform's): what a run's timing was taken on."""
+    cpu = platform.processor() or platform.machine()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return cpu

@@ -1,0 +1,136 @@
+"""`delock publish --run results/<run> --to docs/results/<name>`: a reproduce run's evidence, to commit.
+
+A `delock reproduce` directory holds its tables and JSON beside the post-trained checkpoints.
+The docs may cite only what is committed, so this copies the evidence, and nothing else, into a
+folder of the repository: `tables.md`, `results.json`, `config.json`, λ's sweep, every per-job
+JSON, the figures and the analysis files; never `runs/` (the checkpoints) or any weights. It adds
+`provenance.json` and a `README.md` that say which run, commit, machine and date. Refused before
+anything is written: a folder that is not a finished reproduce run, a destination that exists
+(unless `--force`), evidence over `--max-mb` (the issue's cap for a run: 5 MB). The copy is
+written beside the destination and moved into place whole.
+"""
+
+from __future__ import annotations
+
+import platform
+import shutil
+import subprocess
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from delock.checkpoint import atomic_write_json, read_json, replace_dir
+
+# What a reproduce run writes that is not evidence: its checkpoints, and weights anywhere.
+SKIPPED_DIRS: frozenset[str] = frozenset({"runs"})
+SKIPPED_SUFFIXES: frozenset[str] = frozenset({".safetensors", ".pt", ".pth", ".bin", ".ckpt", ".npz", ".npy"})
+REQUIRED: tuple[str, ...] = ("results.json", "tables.md", "config.json")
+
+
+@dataclass(frozen=True)
+class PublishConfig:
+    """Copy a reproduce run's tables, JSON and figures (no checkpoints) into the repository."""
+
+    run: Path
+    """a `delock reproduce` output directory"""
+    to: Path
+    """where its evidence goes, e.g. docs/results/<name>"""
+    max_mb: float = 5.0
+    """refuse evidence larger than this"""
+    force: bool = False
+    """replace an existing destination"""
+
+    def __post_init__(self) -> None:
+        if not self.max_mb > 0:
+            raise ValueError(f"max_mb must be > 0, got {self.max_mb}")
+
+
+def evidence_files(run: Path) -> list[Path]:
+    """The run's files that are evidence, relative to it, sorted."""
+    out = []
+    for path in sorted(run.rglob("*")):
+        rel = path.relative_to(run)
+        if not path.is_file() or SKIPPED_DIRS & set(rel.parts[:-1]) or path.suffix in SKIPPED_SUFFIXES:
+            continue
+        if any(part.startswith(".") for part in rel.parts):  # half-written temporaries of atomic writes
+            continue
+        out.append(rel)
+    return out
+
+
+def _commit() -> tuple[str | None, bool | None]:
+    """The repository's commit and whether its tracked files differ from it (None outside git)."""
+    try:
+        head = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, check=True).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], capture_output=True,
+                               text=True, check=True).stdout.strip() != ""
+        return head, dirty
+    except (OSError, subprocess.CalledProcessError):
+        return None, None
+
+
+def _machine() -> str:
+    import os
+
+    from delock.run import cpu_name
+
+    return f"{cpu_name()}, {os.cpu_count()} logical CPUs, {platform.system()} {platform.release()}"
+
+
+def _run_date(tables: str) -> str | None:
+    """The date the run's report names in its header ("date YYYY-MM-DD")."""
+    for word, nxt in zip(tables.split(), tables.split()[1:]):
+        if word == "date" and len(nxt.rstrip(",")) == 10:
+            return nxt.rstrip(",")
+    return None
+
+
+def check_run(run: Path) -> None:
+    if not run.is_dir():
+        raise FileNotFoundError(f"no run directory {run}")
+    missing = [name for name in REQUIRED if not (run / name).is_file()]
+    if missing:
+        raise ValueError(f"{run} is not a finished `delock reproduce` run: no {', '.join(missing)} "
+                         "(a run still in progress, or another folder)")
+    read_json(run / "results.json")  # a corrupt report is named here, not copied
+
+
+def publish(cfg: PublishConfig) -> Path:
+    run, to = Path(cfg.run), Path(cfg.to)
+    check_run(run)
+    if to.exists() and not cfg.force:
+        raise FileExistsError(f"{to} exists; pass --force to replace it")
+    if to.resolve().is_relative_to(run.resolve()):
+        raise ValueError(f"the destination {to} lies inside the run {run}")
+    files = evidence_files(run)
+    size = sum((run / f).stat().st_size for f in files)
+    if size > cfg.max_mb * 2**20:
+        largest = sorted(files, key=lambda f: -(run / f).stat().st_size)[:5]
+        raise ValueError(f"{run}'s evidence is {size / 2**20:.1f} MB, over --max-mb {cfg.max_mb:g}; largest: "
+                         + ", ".join(f"{f} ({(run / f).stat().st_size / 2**20:.1f} MB)" for f in largest))
+    tmp = to.parent / f".{to.name}.publishing"
+    shutil.rmtree(tmp, ignore_errors=True)
+    for rel in files:
+        (tmp / rel).parent.mkdir(parents=True, exist_ok=True)
+        shutil.copy2(run / rel, tmp / rel)
+    commit, dirty = _commit()
+    tables = (run / "tables.md").read_text()
+    record = {"run": str(run), "run_date": _run_date(tables), "published": time.strftime("%Y-%m-%d"),
+              "commit": commit, "uncommitted_changes": dirty, "machine": _machine(),
+              "config": read_json(run / "config.json"), "files": [str(f) for f in files], "bytes": size}
+    atomic_write_json(tmp / "provenance.json", record)
+    readme = (f"# {to.name}: a `delock reproduce` run's evidence\n\n"
+              f"Copied by `delock publish --run {run} --to {to}` from the run directory `{run}` (not committed: "
+              f"its checkpoints stay with it). Run date {record['run_date'] or 'unknown'}; published "
+              f"{record['published']} at commit {commit or 'unknown'}"
+              f"{' with uncommitted changes' if dirty else ''}; machine: {record['machine']}. The run's "
+              f"resolved configuration is `config.json`; its tables `tables.md`; every job's JSON under "
+              f"`jobs/`; {len(files)} files, {size / 2**20:.2f} MB (`provenance.json`).\n")
+    (tmp / "README.md").write_text(readme)
+    replace_dir(tmp, to)
+    print(f"published {len(files)} files ({size / 2**20:.2f} MB) of {run} to {to}")
+    return to
+
+
+def run(cfg: PublishConfig) -> Path:
+    return publish(cfg)

@@ -1,0 +1,71 @@
+"""`delock publish`: a reproduce run's evidence copied without its checkpoints, with provenance;
+bad input refused before anything is written."""
+
+import json
+
+import pytest
+
+from delock.cli import main
+from delock.publish import PublishConfig, evidence_files, publish
+
+
+def _run(tmp_path, extra_mb: float = 0.0):
+    run = tmp_path / "results" / "2026-12-24"
+    (run / "jobs" / "lam_sweep").mkdir(parents=True)
+    (run / "runs" / "T2-sft-s0" / "model").mkdir(parents=True)
+    (run / "config.json").write_text(json.dumps({"seeds": 1, "quick": True}))
+    (run / "results.json").write_text(json.dumps({"jobs": [{"task": "T2", "recipe": "sft"}]}))
+    (run / "tables.md").write_text("# Lock-in benchmark\nrun: date 2026-12-24, 1 training seed(s)\n## Table 2\n")
+    (run / "jobs" / "T2-sft-s0.json").write_text("{}")
+    (run / "jobs" / "lam_sweep" / "T2-delock_no_cpg-s0-lam0.01.json").write_text("{}")
+    (run / "table2.png").write_bytes(b"\x89PNG" + b"\0" * int(extra_mb * 2**20))
+    (run / "runs" / "T2-sft-s0" / "model" / "model.safetensors").write_bytes(b"\0" * 1024)
+    (run / "runs" / "T2-sft-s0" / "metadata.json").write_text("{}")
+    (run / "stray.safetensors").write_bytes(b"\0" * 16)
+    (run / "jobs" / ".T2-sft-s0.json.tmp").write_text("{")
+    return run
+
+
+def test_publish_copies_the_evidence_and_no_checkpoint(tmp_path):
+    run = _run(tmp_path)
+    to = tmp_path / "docs" / "results" / "v7-quick"
+    publish(PublishConfig(run=run, to=to))
+    copied = sorted(str(p.relative_to(to)) for p in to.rglob("*") if p.is_file())
+    assert copied == ["README.md", "config.json", "jobs/T2-sft-s0.json", "jobs/lam_sweep/T2-delock_no_cpg-s0-lam0.01.json",
+                      "provenance.json", "results.json", "table2.png", "tables.md"]
+    record = json.loads((to / "provenance.json").read_text())
+    assert record["run_date"] == "2026-12-24" and record["config"] == {"seeds": 1, "quick": True}
+    assert record["machine"] and "runs/" not in "".join(record["files"])
+    assert "not committed" in (to / "README.md").read_text()
+    assert not list(to.parent.glob(".*publishing*"))  # moved into place whole
+    assert [str(f) for f in evidence_files(run)] == sorted(record["files"])
+
+
+def test_publish_refuses_before_writing(tmp_path):
+    run = _run(tmp_path, extra_mb=1.5)
+    to = tmp_path / "out"
+    with pytest.raises(ValueError, match="over --max-mb 1"):
+        publish(PublishConfig(run=run, to=to, max_mb=1))
+    assert not to.exists() and not list(tmp_path.glob(".out*"))
+    (run / "tables.md").unlink()  # a run still in progress
+    with pytest.raises(ValueError, match="not a finished `delock reproduce` run: no tables.md"):
+        publish(PublishConfig(run=run, to=to))
+    with pytest.raises(FileNotFoundError, match="no run directory"):
+        publish(PublishConfig(run=tmp_path / "nowhere", to=to))
+    with pytest.raises(ValueError, match="max_mb"):
+        PublishConfig(run=run, to=to, max_mb=0)
+
+
+def test_publish_keeps_an_existing_destination_unless_forced(tmp_path):
+    run = _run(tmp_path)
+    to = tmp_path / "dest"
+    to.mkdir()
+    (to / "keep.md").write_text("earlier")
+    with pytest.raises(FileExistsError, match="--force"):
+        publish(PublishConfig(run=run, to=to))
+    assert (to / "keep.md").exists()
+    main(["publish", "--run", str(run), "--to", str(to), "--force"])  # through the command line
+    assert not (to / "keep.md").exists() and (to / "tables.md").exists()
+    (run / "results.json").write_text("{")  # a corrupt report is named, not copied
+    with pytest.raises(Exception, match="corrupt JSON"):
+        publish(PublishConfig(run=run, to=tmp_path / "other"))
