@@ -21,6 +21,9 @@ def _run(tmp_path, extra_mb: float = 0.0):
     (run / "table2.png").write_bytes(b"\x89PNG" + b"\0" * int(extra_mb * 2**20))
     (run / "runs" / "T2-sft-s0" / "model" / "model.safetensors").write_bytes(b"\0" * 1024)
     (run / "runs" / "T2-sft-s0" / "metadata.json").write_text("{}")
+    (run / "trainings" / "T2-vision_train-full-s0" / "checkpoint").mkdir(parents=True)
+    (run / "trainings" / "T2-vision_train-full-s0" / "metrics.jsonl").write_text("{}\n")
+    (run / "trainings" / "T2-vision_train-full-s0" / "checkpoint" / "optimizer.pt").write_bytes(b"\0")
     (run / "stray.safetensors").write_bytes(b"\0" * 16)
     (run / "jobs" / ".T2-sft-s0.json.tmp").write_text("{")
     return run
@@ -35,7 +38,7 @@ def test_publish_copies_the_evidence_and_no_checkpoint(tmp_path):
                       "provenance.json", "results.json", "table2.png", "tables.md"]
     record = json.loads((to / "provenance.json").read_text())
     assert record["run_date"] == "2026-12-24" and record["config"] == {"seeds": 1, "quick": True}
-    assert record["machine"] and "runs/" not in "".join(record["files"])
+    assert record["machine"] and not any(f.startswith(("runs/", "trainings/")) for f in record["files"])
     assert "not committed" in (to / "README.md").read_text()
     assert not list(to.parent.glob(".*publishing*"))  # moved into place whole
     assert [str(f) for f in evidence_files(run)] == sorted(record["files"])

@@ -3,7 +3,8 @@
 A `delock reproduce` directory holds its tables and JSON beside the post-trained checkpoints.
 The docs may cite only what is committed, so this copies the evidence, and nothing else, into a
 folder of the repository: `tables.md`, `results.json`, `config.json`, λ's sweep, every per-job
-JSON, the figures and the analysis files; never `runs/` (the checkpoints) or any weights. It adds
+JSON, the figures and the analysis files; never `trainings/` or `runs/` (the checkpoints) or any
+weights. It adds
 `provenance.json` and a `README.md` that say which run, commit, machine and date. Refused before
 anything is written: a folder that is not a finished reproduce run, a destination that exists
 (unless `--force`), evidence over `--max-mb` (the issue's cap for a run: 5 MB). The copy is
@@ -21,8 +22,9 @@ from pathlib import Path
 
 from delock.checkpoint import atomic_write_json, read_json, replace_dir
 
-# What a reproduce run writes that is not evidence: its checkpoints, and weights anywhere.
-SKIPPED_DIRS: frozenset[str] = frozenset({"runs"})
+# What a reproduce run writes that is not evidence: its trainings and runs (checkpoints, optimiser
+# states, adapters), and weights anywhere.
+SKIPPED_DIRS: frozenset[str] = frozenset({"runs", "trainings"})
 SKIPPED_SUFFIXES: frozenset[str] = frozenset({".safetensors", ".pt", ".pth", ".bin", ".ckpt", ".npz", ".npy"})
 REQUIRED: tuple[str, ...] = ("results.json", "tables.md", "config.json")
 
