@@ -8,7 +8,8 @@ in a CPU prototype learned to carry to large plates but never to reach 5-pixel o
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
+from types import MappingProxyType
 
 import numpy as np
 
@@ -84,8 +85,9 @@ def _object_layers(kind: str, colour: str | None, u, v):
         return [*((m, "carrot_top") for m in leaves), (_poly(u, v, [(-0.21, 0), (0.1, -0.105), (0.1, 0.105)]), "carrot")]
     if kind == "banana":
         # A crescent: a disc minus a shifted disc, lifted so the anchor (its grasp point) sits
-        # inside the fruit, on its pixels' centroid as every other kind's does (until v7gy it was
-        # drawn 0.14 below it, the anchor in the crescent's hollow; model card "The banana's anchor")
+        # inside the fruit, on its pixels' centroid as every other kind's does (before commit
+        # ef3aef0 it was drawn 0.14 below it, the anchor in the crescent's hollow; model card
+        # "The banana's anchor")
         w = v - 0.07
         body = _disc(u, w, 0, 0, 0.2) & ~_disc(u, w, 0, 0.11, 0.17)
         tips = _disc(u, w, -0.165, 0.095, 0.03) | _disc(u, w, 0.165, 0.095, 0.03)
@@ -115,7 +117,7 @@ def object_shape(kind: str, colour: str | None) -> Shape:
 # Where a door label's shape sits below its place, in units of its size: the banana label keeps
 # the drawing every benchmark run and shipped generalist has read T8 by (commit ef3aef0 moved the
 # banana object onto its anchor, where it is grasped; a label is read, not grasped).
-ICON_DROP: dict[str, float] = {"banana": 0.14}
+ICON_DROP: Mapping[str, float] = MappingProxyType({"banana": 0.14})
 
 
 def icon_layers(icon: str, u, v, cx: float, cy: float, size: float):
