@@ -172,14 +172,26 @@ def test_every_kind_is_drawn_around_its_anchor():
         assert np.hypot(u[drawn].mean() - 0.1, v[drawn].mean() + 0.05 + drop) < 0.03, icon
 
 
-def test_t8_doors_render_as_every_benchmark_run_saw_them():
+# sha256 (first 16 hex digits) of every camera frame of expert rollouts of seeds 0-7, computed at
+# commit 1cb46f8, before the banana object moved onto its anchor (None: the in-distribution scene)
+BENCHMARK_FRAMES = {
+    ("T1", None): "6b9504786faf1053", ("T1", "ood_location"): "886d75afbdf6b5e5", ("T2", None): "1d23e8d9cf0398ba",
+    ("T3", None): "44303717dc1b9df9", ("T4", None): "6c4aca7e61896789", ("T4", "ood_location"): "c31fdf08696557d5",
+    ("T5", None): "3431a876307623bc", ("T6", None): "747d773efd7b15e9", ("T7", None): "9e69c21563dd9f88",
+    ("T8", None): "7b6ff09dcf483025",
+}
+
+
+def test_benchmark_frames_render_as_every_benchmark_run_saw_them():
     """The banana object was moved onto its anchor; the banana door label was not (`shapes.ICON_DROP`):
-    T8's frames, expert rollouts of eight seeds, hash as they did before the move (commit 1cb46f8)."""
+    every task's frames hash as they did before the move, so every benchmark table stands (T8's
+    failed with the label moved too)."""
     import hashlib
 
-    env, frames = rollout("T8", list(range(8)))
-    digest = hashlib.sha256()
-    for obs in frames:
-        for cam in sorted(obs["images"]):
-            digest.update(np.ascontiguousarray(obs["images"][cam]).tobytes())
-    assert digest.hexdigest()[:16] == "7b6ff09dcf483025"
+    for (task, condition), expected in BENCHMARK_FRAMES.items():
+        _, frames = rollout(task, list(range(8)), condition)
+        digest = hashlib.sha256()
+        for obs in frames:
+            for cam in sorted(obs["images"]):
+                digest.update(np.ascontiguousarray(obs["images"][cam]).tobytes())
+        assert digest.hexdigest()[:16] == expected, (task, condition)

@@ -13,6 +13,7 @@ written beside the destination and moved into place whole.
 
 from __future__ import annotations
 
+import os
 import platform
 import shutil
 import subprocess
@@ -72,8 +73,6 @@ def _commit() -> tuple[str | None, bool | None]:
 
 
 def _machine() -> str:
-    import os
-
     from delock.run import cpu_name
 
     return f"{cpu_name()}, {os.cpu_count()} logical CPUs, {platform.system()} {platform.release()}"
