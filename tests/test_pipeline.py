@@ -81,6 +81,10 @@ def test_reproduce_writes_complete_tables(generalist, tmp_path):
     reproduce(dataclasses.replace(cfg, report_only=True))
     rewritten = (out / "tables.md").read_text()
     assert "this invocation" not in rewritten and f"job time {job_minutes:.1f} min" in rewritten
+    # every invocation is recorded with its commit (three here: the run, the resume, the report)
+    invocations = json.loads((out / "invocations.json").read_text())["invocations"]
+    assert [i["report_only"] for i in invocations] == [False, False, True]
+    assert all("commit" in i and i["machine"] and i["started"].endswith("Z") for i in invocations)
 
 
 def test_generalist_row_covers_a_widened_run(generalist, tmp_path):

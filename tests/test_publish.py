@@ -6,7 +6,8 @@ import json
 import pytest
 
 from delock.cli import main
-from delock.publish import PublishConfig, evidence_files, publish
+from delock.publish import PublishConfig, evidence_files, publish, repo_root
+from delock.run import record_invocation
 
 
 def _run(tmp_path, extra_mb: float = 0.0):
@@ -72,3 +73,26 @@ def test_publish_keeps_an_existing_destination_unless_forced(tmp_path):
     (run / "results.json").write_text("{")  # a corrupt report is named, not copied
     with pytest.raises(Exception, match="corrupt JSON"):
         publish(PublishConfig(run=run, to=tmp_path / "other"))
+
+
+def test_publish_names_the_runs_commits_and_drops_machine_paths(tmp_path):
+    """A run's config holds the generalist's absolute path (the checkout's, on the machine it ran on):
+    the copy names it relative to the checkout; the commits the run's invocations ran at are named."""
+    run = _run(tmp_path)
+    absolute = repo_root() / "src" / "delock" / "assets" / "generalist"
+    (run / "config.json").write_text(json.dumps({"seeds": 1, "base": str(absolute)}))
+    first = record_invocation(run, shard="0/2", report_only=False)
+    record_invocation(run, shard="1/2", report_only=False)
+    to = tmp_path / "published"
+    publish(PublishConfig(run=run, to=to))
+    assert json.loads((to / "config.json").read_text())["base"] == "src/delock/assets/generalist"
+    record = json.loads((to / "provenance.json").read_text())
+    assert record["config"]["base"] == "src/delock/assets/generalist"
+    assert str(repo_root()) not in (to / "provenance.json").read_text()
+    assert len(json.loads((to / "invocations.json").read_text())["invocations"]) == 2
+    if first["commit"]:  # inside a git checkout (CI's clone is one)
+        assert record["run_commits"] == [first["commit"]] and f"run at commit {first['commit']}" in (to / "README.md").read_text()
+    # a run from before invocations.json says so
+    (run / "invocations.json").unlink()
+    publish(PublishConfig(run=run, to=to, force=True))
+    assert "commit not recorded" in (to / "README.md").read_text()

@@ -5,7 +5,9 @@ The docs may cite only what is committed, so this copies the evidence, and nothi
 folder of the repository: `tables.md`, `results.json`, `config.json`, λ's sweep, every per-job
 JSON, the figures and the analysis files; never `trainings/` or `runs/` (the checkpoints) or any
 weights. It adds
-`provenance.json` and a `README.md` that say which run, commit, machine and date. Refused before
+`provenance.json` and a `README.md` that say which run, commits (the run's, from its
+`invocations.json`, and the one it was published at), machine and date; absolute paths into the
+checkout are rewritten as relative ones. Refused before
 anything is written: a folder that is not a finished reproduce run, a destination that exists
 (unless `--force`), evidence over `--max-mb` (the issue's cap for a run: 5 MB). The copy is
 written beside the destination and moved into place whole.
@@ -14,7 +16,6 @@ written beside the destination and moved into place whole.
 from __future__ import annotations
 
 import os
-import platform
 import shutil
 import subprocess
 import time
@@ -22,12 +23,14 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from delock.checkpoint import atomic_write_json, read_json, replace_dir
+from delock.run import INVOCATIONS, git_state, machine_line
 
 # What a reproduce run writes that is not evidence: its trainings and runs (checkpoints, optimiser
 # states, adapters), and weights anywhere.
 SKIPPED_DIRS: frozenset[str] = frozenset({"runs", "trainings"})
 SKIPPED_SUFFIXES: frozenset[str] = frozenset({".safetensors", ".pt", ".pth", ".bin", ".ckpt", ".npz", ".npy"})
 REQUIRED: tuple[str, ...] = ("results.json", "tables.md", "config.json")
+TEXT_SUFFIXES: frozenset[str] = frozenset({".json", ".md", ".txt", ".csv"})
 
 
 @dataclass(frozen=True)
@@ -61,21 +64,25 @@ def evidence_files(run: Path) -> list[Path]:
     return out
 
 
-def _commit() -> tuple[str | None, bool | None]:
-    """The repository's commit and whether its tracked files differ from it (None outside git)."""
+def repo_root() -> Path:
+    """The checkout the evidence is copied into (git's top level, else the working directory)."""
     try:
-        head = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, check=True).stdout.strip()
-        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], capture_output=True,
-                               text=True, check=True).stdout.strip() != ""
-        return head, dirty
+        return Path(subprocess.run(["git", "rev-parse", "--show-toplevel"], capture_output=True, text=True,
+                                   check=True).stdout.strip()).resolve()
     except (OSError, subprocess.CalledProcessError):
-        return None, None
+        return Path.cwd().resolve()
 
 
-def _machine() -> str:
-    from delock.run import cpu_name
-
-    return f"{cpu_name()}, {os.cpu_count()} logical CPUs, {platform.system()} {platform.release()}"
+def without_root(path: Path, roots: tuple[Path, ...]) -> None:
+    """Rewrite a copied text file's absolute paths under `roots` (the checkout, the package's) as
+    relative ones: the evidence names the project's files, not the machine it ran on."""
+    if path.suffix not in TEXT_SUFFIXES:
+        return
+    text = new = path.read_text()
+    for root in roots:
+        new = new.replace(f"{root}{os.sep}", "").replace(str(root), ".")
+    if new != text:
+        path.write_text(new)
 
 
 def _run_date(tables: str) -> str | None:
@@ -111,18 +118,25 @@ def publish(cfg: PublishConfig) -> Path:
                          + ", ".join(f"{f} ({(run / f).stat().st_size / 2**20:.1f} MB)" for f in largest))
     tmp = to.parent / f".{to.name}.publishing"
     shutil.rmtree(tmp, ignore_errors=True)
+    roots = tuple(dict.fromkeys((repo_root(), Path(__file__).resolve().parents[2])))
     for rel in files:
         (tmp / rel).parent.mkdir(parents=True, exist_ok=True)
         shutil.copy2(run / rel, tmp / rel)
-    commit, dirty = _commit()
+        without_root(tmp / rel, roots)
+    commit, dirty = git_state()
     tables = (run / "tables.md").read_text()
-    record = {"run": str(run), "run_date": _run_date(tables), "published": time.strftime("%Y-%m-%d"),
-              "commit": commit, "uncommitted_changes": dirty, "machine": _machine(),
-              "config": read_json(run / "config.json"), "files": [str(f) for f in files], "bytes": size}
+    invocations = read_json(tmp / INVOCATIONS)["invocations"] if (tmp / INVOCATIONS).exists() else []
+    run_commits = list(dict.fromkeys(i["commit"] for i in invocations if i.get("commit")))
+    record = {"run": str(run), "run_date": _run_date(tables), "run_commits": run_commits,
+              "published": time.strftime("%Y-%m-%d"), "commit": commit, "uncommitted_changes": dirty,
+              "machine": machine_line(), "config": read_json(tmp / "config.json"),
+              "files": [str(f) for f in files], "bytes": size}
     atomic_write_json(tmp / "provenance.json", record)
+    ran = (f"run at commit {', '.join(run_commits)} ({len(invocations)} invocation(s): `{INVOCATIONS}`)"
+           if run_commits else "its commit not recorded (a run from before `invocations.json`)")
     readme = (f"# {to.name}: a `delock reproduce` run's evidence\n\n"
               f"Copied by `delock publish --run {run} --to {to}` from the run directory `{run}` (not committed: "
-              f"its checkpoints stay with it). Run date {record['run_date'] or 'unknown'}; published "
+              f"its checkpoints stay with it). Run date {record['run_date'] or 'unknown'}, {ran}; published "
               f"{record['published']} at commit {commit or 'unknown'}"
               f"{' with uncommitted changes' if dirty else ''}; machine: {record['machine']}. The run's "
               f"resolved configuration is `config.json`; its tables `tables.md`; every job's JSON under "

@@ -27,7 +27,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from delock.checkpoint import atomic_write_bytes, atomic_write_json, read_json
-from delock.run import RunRecord, checkpoint_record, has_record, read_record, write_record
+from delock.run import RunRecord, checkpoint_record, has_record, read_record, record_invocation, write_record
 from delock.suites.registry import DEFAULT_SUITE, get_suite
 
 ALL_TASKS = ("T1", "T2", "T3", "T4", "T5", "T6", "T7", "T8")
@@ -346,6 +346,7 @@ def run(cfg: ReproduceConfig) -> Path:
     check_setup(out, cfg)
     atomic_write_json(out / "config.json", {k: str(v) if isinstance(v, Path) else v
                                             for k, v in dataclasses.asdict(cfg).items()})
+    record_invocation(out, shard=cfg.shard, report_only=cfg.report_only)  # the commit each invocation ran at
     t0 = time.time()
     if not cfg.report_only:
         if cfg.shard_index()[0] == 0:

@@ -10,7 +10,10 @@ field's default where they lack it (tests/data/legacy_runs/ holds examples).
 from __future__ import annotations
 
 import dataclasses
+import os
 import platform
+import subprocess
+import time
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -194,3 +197,35 @@ def cpu_name() -> str:
     except OSError:
         pass
     return cpu
+
+
+def machine_line() -> str:
+    """The CPU, its logical CPU count and the OS: the machine a run's numbers were taken on."""
+    return f"{cpu_name()}, {os.cpu_count()} logical CPUs, {platform.system()} {platform.release()}"
+
+
+def git_state(where: Path | None = None) -> tuple[str | None, bool | None]:
+    """The repository's commit at `where` (default: the working directory) and whether its tracked
+    files differ from it; (None, None) outside a git checkout."""
+    def git(*args: str) -> str:
+        return subprocess.run(["git", *args], capture_output=True, text=True, check=True, cwd=where).stdout.strip()
+
+    try:
+        return git("rev-parse", "HEAD"), git("status", "--porcelain", "--untracked-files=no") != ""
+    except (OSError, subprocess.CalledProcessError):
+        return None, None
+
+
+INVOCATIONS = "invocations.json"
+
+
+def record_invocation(out: Path, **fields) -> dict:
+    """Append this invocation (UTC start, commit, uncommitted changes, machine, `fields`) to
+    `out`/invocations.json: a run made by several invocations (shards, resumes) keeps each one's."""
+    commit, dirty = git_state()
+    entry = {"started": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "commit": commit,
+             "uncommitted_changes": dirty, "machine": machine_line(), **fields}
+    path = Path(out) / INVOCATIONS
+    earlier = read_json(path)["invocations"] if path.exists() else []
+    atomic_write_json(path, {"invocations": [*earlier, entry]})
+    return entry
