@@ -118,7 +118,8 @@ def publish(cfg: PublishConfig) -> Path:
                          + ", ".join(f"{f} ({(run / f).stat().st_size / 2**20:.1f} MB)" for f in largest))
     tmp = to.parent / f".{to.name}.publishing"
     shutil.rmtree(tmp, ignore_errors=True)
-    roots = tuple(dict.fromkeys((repo_root(), Path(__file__).resolve().parents[2])))
+    source = Path(__file__).resolve().parents[2]  # the checkout delock runs from, when it is one
+    roots = tuple(dict.fromkeys((repo_root(), *([source] if (source / "pyproject.toml").is_file() else []))))
     for rel in files:
         (tmp / rel).parent.mkdir(parents=True, exist_ok=True)
         shutil.copy2(run / rel, tmp / rel)
