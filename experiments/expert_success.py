@@ -20,15 +20,20 @@ from delock.suites import TASKS
 from delock.suites.tabletop import SuiteConfig, TabletopEnv, expert_actions
 
 
-def rollout(source: str, condition: str | None, seeds: range, config: SuiteConfig) -> tuple[np.ndarray, np.ndarray]:
-    """Success (n,) bool and steps (n,) of the expert on `seeds`."""
-    env = TabletopEnv(source, len(seeds), config)
-    env.reset(seeds, condition)
+def _expert_episodes(env: TabletopEnv) -> tuple[np.ndarray, np.ndarray]:
+    """Success (n,) bool and steps (n,) of the expert's episodes from the env's reset state."""
     rng = np.random.default_rng(0)
     info = {}
     while not env.done.all():
         _, _, _, _, info = env.step(expert_actions(env, rng))
     return np.asarray(info["is_success"], dtype=bool), np.asarray(info["elapsed_steps"])
+
+
+def rollout(source: str, condition: str | None, seeds: range, config: SuiteConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Success (n,) bool and steps (n,) of the expert on `seeds`."""
+    env = TabletopEnv(source, len(seeds), config)
+    env.reset(seeds, condition)
+    return _expert_episodes(env)
 
 
 def rollout_cells(cell_list, trials: int, split: str, config: SuiteConfig) -> tuple[np.ndarray, np.ndarray]:
@@ -38,12 +43,8 @@ def rollout_cells(cell_list, trials: int, split: str, config: SuiteConfig) -> tu
     jobs = [(c, t) for c in cell_list for t in range(trials)]
     env = TabletopEnv("pretrain", len(jobs), config)
     env.reset_to([cell_scene(c, scene_rng(c, t, split)) for c, t in jobs], seeds=list(range(len(jobs))))
-    rng = np.random.default_rng(0)
-    info = {}
-    while not env.done.all():
-        _, _, _, _, info = env.step(expert_actions(env, rng))
-    shape = (len(cell_list), trials)
-    return np.asarray(info["is_success"], dtype=bool).reshape(shape), np.asarray(info["elapsed_steps"]).reshape(shape)
+    ok, steps = _expert_episodes(env)
+    return ok.reshape(len(cell_list), trials), steps.reshape(len(cell_list), trials)
 
 
 def main() -> None:

@@ -23,7 +23,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from delock.checkpoint import atomic_write_json, read_json, replace_dir
-from delock.run import INVOCATIONS, git_state, machine_line
+from delock.run import INVOCATIONS, git, git_state, machine_line
 
 # What a reproduce run writes that is not evidence: its trainings and runs (checkpoints, optimiser
 # states, adapters), and weights anywhere.
@@ -67,8 +67,7 @@ def evidence_files(run: Path) -> list[Path]:
 def repo_root() -> Path:
     """The checkout the evidence is copied into (git's top level, else the working directory)."""
     try:
-        return Path(subprocess.run(["git", "rev-parse", "--show-toplevel"], capture_output=True, text=True,
-                                   check=True).stdout.strip()).resolve()
+        return Path(git("rev-parse", "--show-toplevel")).resolve()
     except (OSError, subprocess.CalledProcessError):
         return Path.cwd().resolve()
 

@@ -204,14 +204,16 @@ def machine_line() -> str:
     return f"{cpu_name()}, {os.cpu_count()} logical CPUs, {platform.system()} {platform.release()}"
 
 
+def git(*args: str, where: Path | None = None) -> str:
+    """A git command's output in `where` (default: the working directory); raises outside a checkout."""
+    return subprocess.run(["git", *args], capture_output=True, text=True, check=True, cwd=where).stdout.strip()
+
+
 def git_state(where: Path | None = None) -> tuple[str | None, bool | None]:
     """The repository's commit at `where` (default: the working directory) and whether its tracked
     files differ from it; (None, None) outside a git checkout."""
-    def git(*args: str) -> str:
-        return subprocess.run(["git", *args], capture_output=True, text=True, check=True, cwd=where).stdout.strip()
-
     try:
-        return git("rev-parse", "HEAD"), git("status", "--porcelain", "--untracked-files=no") != ""
+        return git("rev-parse", "HEAD", where=where), git("status", "--porcelain", "--untracked-files=no", where=where) != ""
     except (OSError, subprocess.CalledProcessError):
         return None, None
 
