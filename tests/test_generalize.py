@@ -570,3 +570,36 @@ def test_hold_out_scenes_leave_no_scene_whose_other_instruction_answers_a_held_o
         pretrain_scene(_seed_rng(0), 0.5, 0, hold_out=True, scene_variants=-1)
     with pytest.raises(ValueError, match="--hold-out --hold-out-scenes"):
         SuiteConfig(pretrain_hold_out_scenes=True)
+
+
+def test_a_focus_names_the_held_out_cells_mirrors_only_when_asked_and_never_shows_the_held_out_side(tmp_path):
+    from delock.pretrain import PretrainConfig
+    from delock.suites.tabletop.config import SuiteConfig
+    from delock.suites.tabletop.env import _seed_rng
+    from delock.suites.tabletop.generalize import contrast_scene, focus_weights, shows_held_out
+
+    right = "side:banana/objects:right>left"  # a training cell whose mirror (the left banana) is held out
+    report = _report([(right, 17), ("colour:cup:red>blue", 27)]) | {"split": "validation"}
+    # by default the mirror cell weighs nothing (v7's focus stays as it was made); asked, its misses weigh
+    assert focus_weights(report) == (("colour:cup:red>blue", 3.0),)
+    assert focus_weights(report, mirrors=True) == (("colour:cup:red>blue", 3.0), (right, 13.0))
+    with pytest.raises(ValueError, match="contrast-focus-mirrors"):
+        SuiteConfig(pretrain_contrast=0.5, pretrain_focus=((right, 1.0),), pretrain_mix="lookalike_pairs_labels_heavy_mirrors")
+    # only with a mix that draws the mirrors: otherwise the focus would name cells the mix never instructs
+    with pytest.raises(ValueError, match="held_out_mirrors"):
+        SuiteConfig(pretrain_contrast=0.5, pretrain_focus=((right, 1.0),), pretrain_focus_mirrors=True)
+    cfg = SuiteConfig(pretrain_contrast=0.5, pretrain_focus=((right, 1.0),), pretrain_focus_mirrors=True,
+                      pretrain_mix="lookalike_pairs_labels_heavy_mirrors")
+    path = tmp_path / "generalize.json"
+    path.write_text(json.dumps(report))
+    assert SuiteConfig(pretrain_contrast=0.5, pretrain_focus=str(path), pretrain_focus_mirrors=True,
+                       pretrain_mix="lookalike_pairs_labels_heavy_mirrors").pretrain_focus == focus_weights(report, mirrors=True)
+    # every focus draw instructs the right banana under both variants: the held-out left never
+    pairs = [[contrast_scene(_seed_rng(s), v, None, cfg.pretrain_focus, 1.0, held_out_mirrors=True) for v in (0, 1)]
+             for s in range(200)]
+    assert all(a == b and " right banana " in f" {a.prompt} " for a, b in pairs)
+    assert not any(shows_held_out(sc) for p in pairs for sc in p)
+    with pytest.raises(ValueError, match="give --contrast-focus too"):
+        PretrainConfig(contrast_share=0.5, contrast_focus_mirrors=True)
+    with pytest.raises(ValueError, match="apply to the tabletop suite only"):
+        PretrainConfig(suite="libero", contrast_share=0.5, contrast_focus=path, contrast_focus_mirrors=True)

@@ -50,7 +50,7 @@ from delock.train import TrainConfig, plot_loss_curve, train
 SUITE_OPTION_DEFAULTS = {"instructions_per_scene": 1, "recovery_share": 0.0, "grip_timing": "arrive",
                          "landing_speed": 1.0,
                          "contrast_share": 0.0, "hold_out": False, "hold_out_scenes": False, "broad_mix": "base", "setup_range": None,
-                         "contrast_focus": None, "contrast_focus_share": 0.5}
+                         "contrast_focus": None, "contrast_focus_share": 0.5, "contrast_focus_mirrors": False}
 
 
 @dataclass(frozen=True)
@@ -144,6 +144,9 @@ class PretrainConfig:
     # cells never; model card "Look-alikes")
     contrast_focus: tuple[Path, ...] | None = None
     contrast_focus_share: float = 0.5
+    # tabletop: the focus may also weigh the cells whose mirror is held out by its prompt alone (the banana on
+    # the right beside one on the left); needs a broad mix that draws them (`held_out_mirrors`). False: as v7
+    contrast_focus_mirrors: bool = False
     broad_mix: str = "base"        # tabletop: how the broad scenes are drawn (suites.tabletop.pretrain.BROAD_MIXES)
     # tabletop: each scene in a set-up drawn from this range (suites.tabletop.setup.SETUP_RANGES; None: the default set-up)
     setup_range: str | None = None
@@ -247,6 +250,8 @@ class PretrainConfig:
                 raise ValueError(f"--contrast-focus {path}: no such file")
         if self.contrast_focus is not None and not self.contrast_share > 0:
             raise ValueError("--contrast-focus needs contrast scenes: give --contrast-share > 0")
+        if self.contrast_focus_mirrors and self.contrast_focus is None:
+            raise ValueError("--contrast-focus-mirrors widens a contrast focus: give --contrast-focus too")
         if self.stem_channels is not None and any(c < 1 for c in self.stem_channels):
             raise ValueError(f"stem_channels must be positive, got {self.stem_channels}")
         if self.token_merge is not None and self.token_merge < 1:

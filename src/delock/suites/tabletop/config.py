@@ -57,6 +57,9 @@ class SuiteConfig:
         `delock generalize` reports whose training cells then weigh their misses, summed over the
         reports (`generalize.focus_weights`); () for none. A share `pretrain_focus_share` of the contrast
         scenes picks a focus cell by its weight, the rest are drawn as `pretrain_mix` says.
+    pretrain_focus_mirrors: the focus may also name (a report's misses also weigh) the cells whose
+        mirror is held out by its prompt alone (`generalize.mirror_held_out_by_prompt`); only with
+        a `pretrain_mix` that draws them (`held_out_mirrors`). False: as v7 was made.
     setup: the deployment's appearance and embodiment (`setup.Setup`; a dict as `asdict` wrote
         it is read back); the default is the identity.
     pretrain_setups: a range of set-ups (`setup.SetupRange`, or a name of `setup.SETUP_RANGES`)
@@ -81,6 +84,7 @@ class SuiteConfig:
     pretrain_mix: str = "base"
     pretrain_focus: tuple[tuple[str, float], ...] = ()
     pretrain_focus_share: float = 0.5
+    pretrain_focus_mirrors: bool = False
     setup: Setup = field(default_factory=Setup)
     pretrain_setups: SetupRange | None = None
 
@@ -143,11 +147,17 @@ class SuiteConfig:
                     reports.append(json.loads(path.read_text()))
                 except (OSError, json.JSONDecodeError) as err:
                     raise ValueError(f"pretrain_focus: cannot read the generalize report {path}: {err}") from err
-            focus = focus_weights(*reports)
+            focus = focus_weights(*reports, mirrors=self.pretrain_focus_mirrors)
         else:
             focus = tuple((str(n), float(w)) for n, w in focus)
+        if self.pretrain_focus_mirrors:
+            from delock.suites.tabletop.pretrain import broad_mix
+
+            if not broad_mix(self.pretrain_mix).held_out_mirrors:
+                raise ValueError(f"pretrain_focus_mirrors needs a broad mix that draws the held-out cells' mirrors "
+                                 f"(held_out_mirrors); {self.pretrain_mix!r} does not")
         if focus:
-            check_focus(focus)
+            check_focus(focus, mirrors=self.pretrain_focus_mirrors)
         object.__setattr__(self, "pretrain_focus", focus)
         if not 0.0 < self.pretrain_focus_share <= 1.0:
             raise ValueError(f"pretrain_focus_share must be in (0, 1], got {self.pretrain_focus_share!r}")

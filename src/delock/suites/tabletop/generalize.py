@@ -125,16 +125,17 @@ def _training_pool(mirrors: bool = False) -> tuple[tuple[Cell, ...], dict[str, t
     return pool, {a: tuple(c for c in pool if c.attribute == a) for a in ATTRIBUTES}
 
 
-def focus_weights(*reports: Mapping) -> tuple[tuple[str, float], ...]:
+def focus_weights(*reports: Mapping, mirrors: bool = False) -> tuple[tuple[str, float], ...]:
     """Contrast-cell weights from one or more `delock generalize` reports (their JSON, read): each
     training cell by its misses (trials − successes), summed over the reports, so a cell that several
     runs miss weighs more than one that one run missed by chance. Held-out cells (and those whose
     mirror is held out) are no training cells and get none, so a focus never shows a held-out
-    composition. A report on test seeds is refused: the data a generalist is trained on must not
-    be chosen by its test results."""
+    composition. With `mirrors` the cells whose mirror is held out by its prompt alone weigh their
+    misses too (`training_cells(mirrors=True)`). A report on test seeds is refused: the data a
+    generalist is trained on must not be chosen by its test results."""
     if not reports:
         raise ValueError("a contrast focus needs at least one `delock generalize` report")
-    pool = {c.name for c in _training_pool()[0]}
+    pool = {c.name for c in _training_pool(mirrors)[0]}
     known = {c.name for c in cells()}
     weights: dict[str, float] = {}
     for report in reports:
@@ -156,18 +157,18 @@ def focus_weights(*reports: Mapping) -> tuple[tuple[str, float], ...]:
     return tuple(sorted(weights.items()))
 
 
-def check_focus(focus: tuple[tuple[str, float], ...]) -> None:
-    pool = {c.name for c in _training_pool()[0]}
+def check_focus(focus: tuple[tuple[str, float], ...], mirrors: bool = False) -> None:
+    pool = {c.name for c in _training_pool(mirrors)[0]}
     bad = [n for n, _ in focus if n not in pool]
     if bad:
-        raise ValueError(f"focus cells {bad[:5]} are not training cells (unknown, or held out)")
+        raise ValueError(f"focus cells {bad[:5]} are not training cells (unknown, held out, or a held-out cell's mirror without --contrast-focus-mirrors)")
     if any(not w >= 0 for _, w in focus) or not sum(w for _, w in focus) > 0:
         raise ValueError("focus weights must be non-negative with a positive sum")
 
 
 @lru_cache(maxsize=8)
 def _focus_table(focus: tuple[tuple[str, float], ...]) -> tuple[tuple[Cell, ...], np.ndarray]:
-    by_name = {c.name: c for c in _training_pool()[0]}
+    by_name = {c.name: c for c in _training_pool(mirrors=True)[0]}  # a lookup: check_focus chose the pool
     p = np.array([w for _, w in focus], dtype=float)
     return tuple(by_name[n] for n, _ in focus), p / p.sum()
 

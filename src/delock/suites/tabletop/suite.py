@@ -15,7 +15,8 @@ PRETRAIN_OPTIONS = {"instructions_per_scene": "pretrain_instructions", "recovery
                     "contrast_share": "pretrain_contrast",
                     "hold_out": "pretrain_hold_out", "hold_out_scenes": "pretrain_hold_out_scenes",
                     "broad_mix": "pretrain_mix", "setup_range": "pretrain_setups",
-                    "contrast_focus": "pretrain_focus", "contrast_focus_share": "pretrain_focus_share"}
+                    "contrast_focus": "pretrain_focus", "contrast_focus_share": "pretrain_focus_share",
+                    "contrast_focus_mirrors": "pretrain_focus_mirrors"}
 
 
 @dataclass(frozen=True)
