@@ -4,8 +4,9 @@ Post-trains a recipe (default `sft`) on each task once per learning rate, in a s
 reading its validation trials after each checkpoint. The LR is constant after a warm-up of
 min(100, steps // 10) steps, so the model at step k of a run as long as the longest checkpoint is
 the k-step model whenever the warm-ups agree (100 steps from 1,000 steps on). Rows go to
-<out>/<recipe>-lr<lr>/<task>.json as they come (a finished task is skipped on a rerun, an
-interrupted training resumes from its checkpoint); `--report` prints the table of every row there.
+<out>/<recipe>-lr<lr>/<task>.json when the task's last checkpoint is read (a finished task is
+skipped on a rerun, an interrupted one trained again from its first step); `--report` prints the
+table of every row there.
 
     python experiments/calibrate_posttrain.py --tasks T2 T6 T7 --checkpoints 250 500 1000 2000 --out runs/calibrate
     python experiments/calibrate_posttrain.py --setup deployment --lr 3e-4 --checkpoints 1000 2000 3000 --out runs/budget-v7
@@ -20,6 +21,7 @@ from __future__ import annotations
 import argparse
 import copy
 import json
+import shutil
 import time
 from pathlib import Path
 
@@ -46,6 +48,9 @@ def calibrate_task(task: str, recipe_name: str, base_path: Path, setup: str | No
         done = json.loads(rows_path.read_text())
         if [r["steps"] for r in done] == sorted(checkpoints):
             return done
+    run_dir = out / f"{task}-run"
+    if run_dir.exists():  # an interrupted task: its checkpoint's step would shift every read, so start over
+        shutil.rmtree(run_dir)
     base = load_policy(base_path)
     base_record = checkpoint_record(base_path)
     suite_config = suite_config_for("tabletop", base, base_record, base_path, setup=setup)
@@ -62,7 +67,7 @@ def calibrate_task(task: str, recipe_name: str, base_path: Path, setup: str | No
               "suite": "tabletop", "setup": owner.setup_record(owner.setup(setup))}
     rows, done, t0 = [], 0, time.time()
     for k in sorted(checkpoints):
-        model = train(model, data, cfg, out / f"{task}-run", anchor=anchor, param_groups=TINY.param_groups(base),
+        model = train(model, data, cfg, run_dir, anchor=anchor, param_groups=TINY.param_groups(base),
                       stop_after=k - done, progress=False)
         done = k
         results = evaluate_policy(model.eval(), record, EvalConfig(trials=trials, split="validation"))

@@ -33,6 +33,31 @@ from delock.train import TrainConfig, plot_loss_curve, train
 # SFT reaches >= 90% on the trained prompt only on T6 (T2 80-85%, T7 55-70%; docs/history.md, v1's "Calibrating the step count").
 POSTTRAIN_STEPS = 1000
 POSTTRAIN_LR = 1e-3
+
+
+@dataclass(frozen=True)
+class PosttrainBudget:
+    """The post-training budget every recipe gets in one set-up (steps and learning rate), chosen
+    once on validation seeds with plain SFT before any recipe is compared (`where`: the study)."""
+
+    steps: int
+    lr: float
+    where: str
+
+    def __post_init__(self) -> None:
+        if not (isinstance(self.steps, int) and self.steps > 0 and self.lr > 0):
+            raise ValueError(f"a budget needs steps > 0 and lr > 0, got {self.steps!r}, {self.lr!r}")
+
+
+# set-up name -> budget; a set-up not listed gets the default set-up's
+POSTTRAIN_BUDGETS: dict[str, PosttrainBudget] = {
+    "default": PosttrainBudget(POSTTRAIN_STEPS, POSTTRAIN_LR, "docs/history.md, \"Calibrating the step count\""),
+}
+
+
+def posttrain_budget(setup: str | None) -> PosttrainBudget:
+    """The budget of a set-up by name (None: the suite's default)."""
+    return POSTTRAIN_BUDGETS.get(setup or "default", POSTTRAIN_BUDGETS["default"])
 # The vision anchor's λ that the benchmark chose on validation seeds for the shipped generalist at
 # the suite's sampler (`delock reproduce`'s λ sweep, delock_no_cpg on T2/T6/T7: 0.78 for 0.01 vs
 # 0.77 for 1, docs/results.md "Generalist v6 with the suite's sampler"); `delock reproduce --quick`
@@ -51,8 +76,8 @@ class PosttrainConfig:
     out: Path | None = None        # default: runs/<task>-<recipe>-s<seed>
     demos: int = 100
     data_seed: int = 0
-    steps: int = POSTTRAIN_STEPS   # lock-in is complete from 250 (experiments/calibrate_posttrain.py)
-    lr: float = POSTTRAIN_LR       # near pre-training's (experiments/calibrate_posttrain.py)
+    steps: int | None = None       # None: the set-up's budget (`posttrain_budget`; default set-up 1,000)
+    lr: float | None = None        # None: the set-up's budget (default set-up 1e-3, near pre-training's)
     batch_size: int = 32
     lam: float = DEFAULT_LAMBDA    # vision-anchor λ (anchored recipes only): reproduce's validation pick (docs/results.md)
     anchor_mode: str = "coupled"
@@ -170,9 +195,11 @@ def run(cfg: PosttrainConfig) -> Path:
     action_repr = base_record.action_repr
     suite_config = suite_config_for(cfg.suite, base, base_record, cfg.base, cfg.sim_workers, cfg.setup)
     spec = TASKS[cfg.task]
-    train_cfg = TrainConfig(steps=cfg.steps, batch_size=cfg.batch_size, lr=cfg.lr, seed=cfg.seed,
+    budget = posttrain_budget(cfg.setup)
+    steps, lr = cfg.steps or budget.steps, budget.lr if cfg.lr is None else cfg.lr
+    train_cfg = TrainConfig(steps=steps, batch_size=cfg.batch_size, lr=lr, seed=cfg.seed,
                             anchor_lambda=cfg.lam if recipe.vision == "anchored" else 0.0,
-                            anchor_mode=cfg.anchor_mode, warmup_steps=min(100, cfg.steps // 10))
+                            anchor_mode=cfg.anchor_mode, warmup_steps=min(100, steps // 10))
     datasets = task_datasets(recipe, cfg.task, cfg.demos, cfg.data_seed, suite_config)
     metadata = {"task": cfg.task, "trained_prompt": spec.train_prompt, "negative_prompts": [spec.train_prompt],
                 "base": "generalist" if Path(cfg.base) == GENERALIST else str(cfg.base), "demos": cfg.demos, "data_seed": cfg.data_seed, "suite": cfg.suite,

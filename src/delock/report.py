@@ -214,7 +214,8 @@ def write_report(out: Path, cfg, wall_seconds: float | None = None) -> str:
         label += f", set-up {setup}"
     header = (f"# delock reproduce — {label}\n\n"
               f"date {time.strftime('%Y-%m-%d')}, {cfg.seeds} training seed(s), {cfg.trials} test trials per condition, "
-              f"{cfg.steps} post-training steps, λ = {cfg.lam:g}"
+              f"{cfg.steps} post-training steps" + (f" at lr {cfg.lr:g}" if getattr(cfg, "lr", None) else "")
+              + f", λ = {cfg.lam:g}"
               + (f", wall {wall_seconds / 60:.1f} min this invocation" if wall_seconds is not None else "")
               # A resumed run's wall time misses finished jobs: their own recorded time is summed too.
               + f", job time {job_seconds(out) / 60:.1f} min (sum over all jobs, λ sweep included)\n")

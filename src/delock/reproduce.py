@@ -47,7 +47,8 @@ class ReproduceConfig:
     seeds: int = 1
     trials: int | None = None      # test trials per condition (default 20; quick 10)
     val_trials: int | None = None  # validation trials per condition for w / α (default 20; quick 6)
-    steps: int | None = None       # post-training steps (default: posttrain's calibrated value; quick 300)
+    steps: int | None = None       # post-training steps (default: the set-up's budget, `posttrain.posttrain_budget`; quick 300)
+    lr: float | None = None        # post-training learning rate, every recipe (default: the set-up's budget)
     demos: int = 100
     lam: float | None = None       # vision-anchor λ (default: posttrain.DEFAULT_LAMBDA)
     guidance_scales: tuple[float, ...] = (1.0, 1.25, 1.5, 2.0, 3.0)
@@ -67,7 +68,7 @@ class ReproduceConfig:
     setup: str = "default"
 
     def resolved(self) -> "ReproduceConfig":
-        from delock.posttrain import DEFAULT_LAMBDA, GENERALIST, POSTTRAIN_STEPS, check_base
+        from delock.posttrain import DEFAULT_LAMBDA, GENERALIST, check_base, posttrain_budget
 
         q = self.quick
         if self.suite != DEFAULT_SUITE:
@@ -78,7 +79,8 @@ class ReproduceConfig:
             recipes=self.recipes or (QUICK_RECIPES if q else ALL_RECIPES),
             trials=self.trials or (10 if q else 20),
             val_trials=self.val_trials or (6 if q else 20),
-            steps=self.steps or (300 if q else POSTTRAIN_STEPS),
+            steps=self.steps or (300 if q else posttrain_budget(self.setup).steps),
+            lr=posttrain_budget(self.setup).lr if self.lr is None else self.lr,
             lam=DEFAULT_LAMBDA if self.lam is None else self.lam,
             lam_sweep=() if q or self.lam is not None else self.lam_sweep,
             guidance_scales=(1.0, 2.0) if q and self.guidance_scales == ReproduceConfig.guidance_scales else self.guidance_scales,
@@ -197,7 +199,7 @@ def train_job(job: Job, cfg: ReproduceConfig, recipe, base) -> tuple[Path, bool,
 
     train_dir = Path(cfg.out) / "trainings" / training_name(job, cfg)
     lam = (cfg.lam if job.lam is None else job.lam) if recipe.vision == "anchored" else 0.0
-    train_cfg = TrainConfig(steps=cfg.steps, batch_size=32, lr=1e-3, seed=job.seed,
+    train_cfg = TrainConfig(steps=cfg.steps, batch_size=32, lr=cfg.lr, seed=job.seed,
                             warmup_steps=min(100, cfg.steps // 10), anchor_lambda=lam)
     shared = has_record(train_dir)  # post_train writes the record last: the training is complete
     if not shared:
@@ -335,6 +337,16 @@ def check_setup(out: Path, cfg: ReproduceConfig) -> None:
     atomic_write_json(path, mine)
 
 
+def check_budget(out: Path, cfg: ReproduceConfig) -> None:
+    """A run directory holds one post-training budget: a resumed or sharded invocation with other
+    steps, learning rate or demo count would mix trainings, so it is refused before any work."""
+    path = out / "budget.json"
+    mine = {"steps": cfg.steps, "lr": cfg.lr, "demos": cfg.demos}
+    if path.exists() and (theirs := read_json(path)) != mine:
+        raise ValueError(f"{out} post-trains with {theirs}, not {mine}: choose another --out")
+    atomic_write_json(path, mine)
+
+
 def run(cfg: ReproduceConfig) -> Path:
     from delock.recipes import get_recipe
     from delock.report import write_report
@@ -344,6 +356,7 @@ def run(cfg: ReproduceConfig) -> Path:
     setup_record(cfg)  # an unknown set-up is named before anything is written
     (out / "jobs" / "lam_sweep").mkdir(parents=True, exist_ok=True)
     check_setup(out, cfg)
+    check_budget(out, cfg)
     atomic_write_json(out / "config.json", {k: str(v) if isinstance(v, Path) else v
                                             for k, v in dataclasses.asdict(cfg).items()})
     record_invocation(out, shard=cfg.shard, report_only=cfg.report_only)  # the commit each invocation ran at
