@@ -92,7 +92,8 @@ def report(out: Path) -> None:
     if not table:
         raise SystemExit(f"no calibration rows under {out}")
     tasks = sorted({t for row in table.values() for t in row})
-    print(f"| recipe | lr | steps | {' | '.join(tasks)} | lowest | total |  (trained prompt, successes of {trials})")
+    print(f"The trained prompt's successes of {trials} validation trials:\n")
+    print(f"| recipe | lr | steps | {' | '.join(tasks)} | lowest | total |")
     print("|---|---|---|" + "---|" * (len(tasks) + 2))
     for (recipe, lr, steps), row in sorted(table.items(), key=lambda kv: (kv[0][0], -kv[0][1], kv[0][2])):
         cells = [str(row.get(t, "–")) for t in tasks]
