@@ -28,6 +28,12 @@ def test_reproduce_post_trains_every_recipe_with_its_set_ups_budget_unless_told(
         assert (cfg.steps, cfg.lr) == (posttrain_budget(setup).steps, posttrain_budget(setup).lr)
     cfg = ReproduceConfig(setup="deployment", steps=50, lr=2e-4, out=tmp_path).resolved()
     assert (cfg.steps, cfg.lr) == (50, 2e-4)
+    # 0 is no budget: refused, not read as "the default" (it was, before `is None`)
+    for bad in ({"steps": 0}, {"lr": 0.0}, {"lr": -1e-3}):
+        with pytest.raises(ValueError, match="set-up's budget"):
+            ReproduceConfig(out=tmp_path, **bad).resolved()
+        with pytest.raises(ValueError, match="set-up's budget"):
+            PosttrainConfig(**bad)
 
 
 def test_a_run_directory_refuses_another_budget_before_any_work(tmp_path):

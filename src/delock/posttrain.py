@@ -87,6 +87,12 @@ class PosttrainConfig:
     sim_workers: int = 2           # simulator processes (LIBERO only)
     setup: str | None = None       # the suite's set-up the demos come from (None: its default; docs/suite.md "Set-ups")
 
+    def __post_init__(self) -> None:
+        if self.steps is not None and not (isinstance(self.steps, int) and self.steps > 0):
+            raise ValueError(f"steps must be a positive int (or None: the set-up's budget), got {self.steps!r}")
+        if self.lr is not None and not self.lr > 0:
+            raise ValueError(f"lr must be > 0 (or None: the set-up's budget), got {self.lr!r}")
+
     def run_dir(self) -> Path:
         return self.out or Path("runs") / f"{self.task}-{self.recipe}-s{self.seed}"
 
@@ -196,7 +202,7 @@ def run(cfg: PosttrainConfig) -> Path:
     suite_config = suite_config_for(cfg.suite, base, base_record, cfg.base, cfg.sim_workers, cfg.setup)
     spec = TASKS[cfg.task]
     budget = posttrain_budget(cfg.setup)
-    steps, lr = cfg.steps or budget.steps, budget.lr if cfg.lr is None else cfg.lr
+    steps, lr = budget.steps if cfg.steps is None else cfg.steps, budget.lr if cfg.lr is None else cfg.lr
     train_cfg = TrainConfig(steps=steps, batch_size=cfg.batch_size, lr=lr, seed=cfg.seed,
                             anchor_lambda=cfg.lam if recipe.vision == "anchored" else 0.0,
                             anchor_mode=cfg.anchor_mode, warmup_steps=min(100, steps // 10))

@@ -71,6 +71,10 @@ class ReproduceConfig:
         from delock.posttrain import DEFAULT_LAMBDA, GENERALIST, check_base, posttrain_budget
 
         q = self.quick
+        if self.steps is not None and not (isinstance(self.steps, int) and self.steps > 0):
+            raise ValueError(f"steps must be a positive int (or None: the set-up's budget), got {self.steps!r}")
+        if self.lr is not None and not self.lr > 0:
+            raise ValueError(f"lr must be > 0 (or None: the set-up's budget), got {self.lr!r}")
         if self.suite != DEFAULT_SUITE:
             return self._resolved_other_suite(check_base)
         return dataclasses.replace(
@@ -79,7 +83,7 @@ class ReproduceConfig:
             recipes=self.recipes or (QUICK_RECIPES if q else ALL_RECIPES),
             trials=self.trials or (10 if q else 20),
             val_trials=self.val_trials or (6 if q else 20),
-            steps=self.steps or (300 if q else posttrain_budget(self.setup).steps),
+            steps=(300 if q else posttrain_budget(self.setup).steps) if self.steps is None else self.steps,
             lr=posttrain_budget(self.setup).lr if self.lr is None else self.lr,
             lam=DEFAULT_LAMBDA if self.lam is None else self.lam,
             lam_sweep=() if q or self.lam is not None else self.lam_sweep,
