@@ -58,6 +58,8 @@ POSTTRAIN_BUDGETS: dict[str, PosttrainBudget] = {
 def posttrain_budget(setup: str | None) -> PosttrainBudget:
     """The budget of a set-up by name (None: the suite's default)."""
     return POSTTRAIN_BUDGETS.get(setup or "default", POSTTRAIN_BUDGETS["default"])
+
+
 # The vision anchor's λ that the benchmark chose on validation seeds for the shipped generalist at
 # the suite's sampler (`delock reproduce`'s λ sweep, delock_no_cpg on T2/T6/T7: 0.78 for 0.01 vs
 # 0.77 for 1, docs/results.md "Generalist v6 with the suite's sampler"); `delock reproduce --quick`
