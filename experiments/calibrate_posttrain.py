@@ -57,7 +57,8 @@ def calibrate_task(task: str, recipe_name: str, base_path: Path, setup: str | No
     recipe = get_recipe(recipe_name)
     total = max(checkpoints)
     torch.manual_seed(seed)  # as posttrain.train_recipe: adapters' init from the run's seed
-    model, anchor = prepare(recipe, copy.deepcopy(base), TINY.param_groups(base))
+    groups = TINY.param_groups(base)
+    model, anchor = prepare(recipe, copy.deepcopy(base), groups)
     data = DatasetBatches(task_datasets(recipe, task, 100, 0, suite_config), action_repr=base_record.action_repr,
                           horizon=base.horizon)
     cfg = TrainConfig(steps=total, lr=lr, seed=seed, warmup_steps=min(100, total // 10),
@@ -67,7 +68,7 @@ def calibrate_task(task: str, recipe_name: str, base_path: Path, setup: str | No
               "suite": "tabletop", "setup": owner.setup_record(owner.setup(setup))}
     rows, done, t0 = [], 0, time.time()
     for k in sorted(checkpoints):
-        model = train(model, data, cfg, run_dir, anchor=anchor, param_groups=TINY.param_groups(base),
+        model = train(model, data, cfg, run_dir, anchor=anchor, param_groups=groups,
                       stop_after=k - done, progress=False)
         done = k
         results = evaluate_policy(model.eval(), record, EvalConfig(trials=trials, split="validation"))

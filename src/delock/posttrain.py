@@ -55,6 +55,14 @@ POSTTRAIN_BUDGETS: dict[str, PosttrainBudget] = {
 }
 
 
+def check_budget_overrides(steps: int | None, lr: float | None) -> None:
+    """Given steps and lr (None: the set-up's budget) must be a budget: 0 is not "the default"."""
+    if steps is not None and not (isinstance(steps, int) and steps > 0):
+        raise ValueError(f"steps must be a positive int (or None: the set-up's budget), got {steps!r}")
+    if lr is not None and not lr > 0:
+        raise ValueError(f"lr must be > 0 (or None: the set-up's budget), got {lr!r}")
+
+
 def posttrain_budget(setup: str | None) -> PosttrainBudget:
     """The budget of a set-up by name (None: the suite's default)."""
     return POSTTRAIN_BUDGETS.get(setup or "default", POSTTRAIN_BUDGETS["default"])
@@ -90,10 +98,7 @@ class PosttrainConfig:
     setup: str | None = None       # the suite's set-up the demos come from (None: its default; docs/suite.md "Set-ups")
 
     def __post_init__(self) -> None:
-        if self.steps is not None and not (isinstance(self.steps, int) and self.steps > 0):
-            raise ValueError(f"steps must be a positive int (or None: the set-up's budget), got {self.steps!r}")
-        if self.lr is not None and not self.lr > 0:
-            raise ValueError(f"lr must be > 0 (or None: the set-up's budget), got {self.lr!r}")
+        check_budget_overrides(self.steps, self.lr)
 
     def run_dir(self) -> Path:
         return self.out or Path("runs") / f"{self.task}-{self.recipe}-s{self.seed}"

@@ -68,13 +68,10 @@ class ReproduceConfig:
     setup: str = "default"
 
     def resolved(self) -> "ReproduceConfig":
-        from delock.posttrain import DEFAULT_LAMBDA, GENERALIST, check_base, posttrain_budget
+        from delock.posttrain import DEFAULT_LAMBDA, GENERALIST, check_base, check_budget_overrides, posttrain_budget
 
         q = self.quick
-        if self.steps is not None and not (isinstance(self.steps, int) and self.steps > 0):
-            raise ValueError(f"steps must be a positive int (or None: the set-up's budget), got {self.steps!r}")
-        if self.lr is not None and not self.lr > 0:
-            raise ValueError(f"lr must be > 0 (or None: the set-up's budget), got {self.lr!r}")
+        check_budget_overrides(self.steps, self.lr)
         if self.suite != DEFAULT_SUITE:
             return self._resolved_other_suite(check_base)
         return dataclasses.replace(
