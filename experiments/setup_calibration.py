@@ -13,6 +13,7 @@ Writes <out>/calibration.json and prints the table; each SFT run is kept under <
 
     python experiments/setup_calibration.py --base src/delock/assets/generalist --setup deployment --out runs/calib-v6
     python experiments/setup_calibration.py --base runs/v8-stage2/model --tasks T2 T6 --out runs/calib-v8
+    python experiments/setup_calibration.py --steps 2000 --lr 3e-4 --trials 50 --out runs/calib-v8-budget   # SFT's budget given
     python experiments/setup_calibration.py --base runs/v8-stage2/model --override wrist_zoom=1.25 rotation_deg=35 \
         --zero-shot-only --out runs/calib-v8-try   # a candidate change of the set-up, check 1 only
 
@@ -29,7 +30,7 @@ from pathlib import Path
 from delock.checkpoint import atomic_write_json
 from delock.evaluate import EvalRunConfig, QualityConfig, quality
 from delock.evaluate import run as evaluate
-from delock.posttrain import PosttrainConfig
+from delock.posttrain import PosttrainConfig, check_budget_overrides, posttrain_budget
 from delock.posttrain import run as posttrain
 from delock.run import has_record
 from delock.suites.spec import TASKS
@@ -55,8 +56,19 @@ def with_overrides(name: str, overrides: list[str]) -> str | dict:
     return fields
 
 
+def check_kept_budget(run_dir: Path, setup: str | dict, steps: int | None, lr: float | None) -> None:
+    """A kept SFT run is reused only if it was trained with this budget: another would shift check 3."""
+    name = setup if isinstance(setup, str) else None  # an overridden set-up has no registered budget
+    want = posttrain_budget(name)
+    want_steps, want_lr = steps or want.steps, lr or want.lr
+    train = json.loads((run_dir / "metadata.json").read_text())["train"]
+    if (train["steps"], train["lr"]) != (want_steps, want_lr):
+        raise SystemExit(f"{run_dir} was trained {train['steps']} steps at lr {train['lr']}, this calibration asks "
+                         f"{want_steps} at {want_lr}: give another --out")
+
+
 def calibrate(base: Path, setup: str | dict, tasks: list[str], out: Path, trials: int, demos: int,
-              zero_shot_only: bool = False) -> dict:
+              zero_shot_only: bool = False, steps: int | None = None, lr: float | None = None) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     zero = quality(QualityConfig(checkpoint=base, trials=trials, split="validation", setup=setup,
                                  out=out / "quality-setup.json"))
@@ -69,8 +81,11 @@ def calibrate(base: Path, setup: str | dict, tasks: list[str], out: Path, trials
     sft = {}
     for task in tasks:
         run_dir = out / f"sft-{task}"
-        if not has_record(run_dir):
-            posttrain(PosttrainConfig(task=task, recipe="sft", base=base, demos=demos, setup=setup, out=run_dir))
+        if has_record(run_dir):
+            check_kept_budget(run_dir, setup, steps, lr)
+        else:
+            posttrain(PosttrainConfig(task=task, recipe="sft", base=base, demos=demos, setup=setup, steps=steps, lr=lr,
+                                      out=run_dir))
         report = evaluate(EvalRunConfig(run=run_dir, trials=trials, split="validation"))
         sft[task] = next(c for c in report["conditions"] if c["condition"] == "in_distribution")
     rows = []
@@ -81,7 +96,9 @@ def calibrate(base: Path, setup: str | dict, tasks: list[str], out: Path, trials
                      "zero_shot_novel": {r.condition: [r.successes, r.trials] for r in novel},
                      "sft_trained": [sft[task]["successes"], sft[task]["trials"]]})
     lowest_default = min(r.rate for r in default)
-    result = {"base": str(base), "setup": setup, "trials": trials, "demos": demos, "targets": TARGETS, "tasks": rows,
+    budget = {"steps": steps, "lr": lr}  # None: the set-up's registered budget (posttrain.POSTTRAIN_BUDGETS)
+    result = {"base": str(base), "setup": setup, "trials": trials, "demos": demos, "budget": budget,
+              "targets": TARGETS, "tasks": rows,
               "default_quality_lowest": lowest_default,
               "meets": {"zero_shot": all(r["zero_shot_trained"][0] <= TARGETS["zero_shot_trained_at_most"] * r["zero_shot_trained"][1] for r in rows),
                         "default_quality": lowest_default >= TARGETS["default_quality_at_least"],
@@ -97,12 +114,16 @@ def main() -> None:
     parser.add_argument("--tasks", nargs="+", default=list(TASKS))
     parser.add_argument("--trials", type=int, default=20)
     parser.add_argument("--demos", type=int, default=100)
+    parser.add_argument("--steps", type=int, default=None, help="SFT steps (default: the set-up's budget)")
+    parser.add_argument("--lr", type=float, default=None, help="SFT learning rate (default: the set-up's budget)")
     parser.add_argument("--out", type=Path, required=True)
     parser.add_argument("--override", nargs="*", default=[], help="field=value changes to --setup (tuples: a,b,c)")
     parser.add_argument("--zero-shot-only", action="store_true", help="check 1 only (screening a candidate set-up)")
     args = parser.parse_args()
     setup = with_overrides(args.setup, args.override)
-    result = calibrate(args.base, setup, args.tasks, args.out, args.trials, args.demos, args.zero_shot_only)
+    check_budget_overrides(args.steps, args.lr)
+    result = calibrate(args.base, setup, args.tasks, args.out, args.trials, args.demos, args.zero_shot_only,
+                       args.steps, args.lr)
     if args.zero_shot_only:
         print(f"\n| task | condition | generalist in {setup if isinstance(setup, str) else setup['name']} |")
         print("|---|---|---|")
