@@ -10,6 +10,7 @@ from delock.backends.tiny import TinyVLA, TinyVLAConfig
 from delock.pretrain import vocabulary
 from delock.reproduce import ALL_RECIPES, ReproduceConfig
 from delock.reproduce import run as reproduce
+from delock.selection import LAMBDA_EXTENSION, past_the_edge
 
 
 @pytest.fixture(scope="module")
@@ -39,17 +40,20 @@ def test_reproduce_writes_complete_tables(generalist, tmp_path):
         for c in j["conditions"]:
             assert c["trials"] == 2 and 0 <= c["successes"] <= 2
     delock = json.loads((out / "jobs" / "T6-delock-s0.json").read_text())
-    assert set(delock["selection"]["guidance_sweep"]) == {"1", "2"}
+    assert {"1", "2"} <= set(delock["selection"]["guidance_sweep"])
     assert "alpha" in json.loads((out / "jobs" / "T6-retain-s0.json").read_text())["selection"]
     assert (out / "success_bars.png").stat().st_size > 0 and (out / "guidance_sweep.png").stat().st_size > 0
     sweep = json.loads((out / "lam_sweep.json").read_text())
-    assert set(sweep["scores"]) == {"0.0001", "1"} and sweep["chosen"] in (1e-4, 1.0)
+    # the grid (1e-4, 1) chooses an edge, so it is extended past it until the choice lies inside
+    grid = sorted(float(k) for k in sweep["scores"])
+    assert {"0.0001", "1"} <= set(sweep["scores"]) and sweep["chosen"] in grid
+    assert past_the_edge(grid, sweep["chosen"], LAMBDA_EXTENSION, len(grid) - 2) is None
     assert f"λ = {sweep['chosen']:g}" in tables and (out / "lambda_sweep.png").exists()
     assert json.loads((out / "jobs" / "T6-delock-s0.json").read_text())["lam"] == sweep["chosen"]
     assert tables.count("## Probes") == 1 and "Lock-in meter vs test success" in tables
     # recipes that differ only at inference evaluate one training: 6 per task, and delock's seed-0
     # training on the λ-sweep task is the sweep's run at the chosen λ
-    assert len(list((out / "trainings").iterdir())) == 2 * 6 + 2 - 1
+    assert len(list((out / "trainings").iterdir())) == 2 * 6 + len(grid) - 1
     jobs = {name: json.loads((out / "jobs" / f"{name}.json").read_text())
             for name in ("T6-delock-s0", "T6-delock_no_cpg-s0", "T6-sft-s0", "T6-retain-s0", "T4-delock_no_cpg-s0",
                          "T4-delock-s0")}
@@ -69,7 +73,7 @@ def test_reproduce_writes_complete_tables(generalist, tmp_path):
     # resuming skips finished jobs and rewrites the same table
     before = (out / "jobs" / "T6-sft-s0.json").stat().st_mtime_ns
     job_files = list((out / "jobs").rglob("*.json"))
-    assert len(job_files) == len(results["jobs"]) + 2  # + the two λ-sweep jobs
+    assert len(job_files) == len(results["jobs"]) + len(grid)  # + the λ-sweep jobs (one task per λ)
     job_minutes = sum(json.loads(f.read_text()).get("total_seconds", 0.0) for f in job_files) / 60
     assert job_minutes > 0 and f"job time {job_minutes:.1f} min (sum over all jobs" in tables
     reproduce(cfg)

@@ -7,13 +7,44 @@ import torch
 from delock.backends.tiny import TinyVLA, TinyVLAConfig
 from delock.pretrain import vocabulary
 from delock.recipes import get_recipe
-from delock.selection import Selection, choose, merged, select
+from delock.selection import (
+    LAMBDA_EXTENSION,
+    W_EXTENSION,
+    GridExtension,
+    Selection,
+    choose,
+    extended_sweep,
+    merged,
+    past_the_edge,
+    select,
+)
 
 
 def test_choose_takes_the_best_and_breaks_ties_toward_the_safe_value():
     assert choose({1.0: 0.5, 1.5: 0.7, 2.0: 0.7}, prefer=1.0) == 1.5
     assert choose({1.0: 0.5, 2.0: 0.5}, prefer=1.0) == 1.0
     assert choose({1e-6: 0.6, 1e-2: 0.73, 1.0: 0.73}, prefer=1e-6) == 1e-2  # λ: ties to the smallest
+
+
+def test_a_choice_at_the_edge_of_its_grid_extends_the_grid_until_it_lies_inside():
+    # a score that peaks at 5: the grid 1..3 chooses its edge, so 6 is tried, then the choice (6) is
+    # the edge again and 12 is tried: 6 wins and lies inside
+    peak = lambda w: -abs(w - 5.0)  # noqa: E731
+    scores = extended_sweep(peak, (1.0, 1.25, 1.5, 2.0, 3.0), 1.0, W_EXTENSION)
+    assert sorted(scores) == [1.0, 1.25, 1.5, 2.0, 3.0, 6.0, 12.0] and choose(scores, 1.0) == 6.0
+    # inside the grid: nothing is added; at w = 1, CPG's lower bound, nothing is added either
+    assert sorted(extended_sweep(lambda w: -abs(w - 1.5), (1.0, 1.5, 2.0), 1.0, W_EXTENSION)) == [1.0, 1.5, 2.0]
+    assert sorted(extended_sweep(lambda w: -w, (1.0, 2.0), 1.0, W_EXTENSION)) == [1.0, 2.0]
+    # λ grows both ways by decades of 100, at most twice: a score that keeps rising stops at the limit
+    assert past_the_edge((1e-6, 1e-4, 1e-2, 1.0), 1.0, LAMBDA_EXTENSION, 0) == 100.0
+    assert past_the_edge((1e-6, 1e-4, 1e-2, 1.0), 1e-6, LAMBDA_EXTENSION, 0) == pytest.approx(1e-8)
+    assert past_the_edge((1e-6, 1e-4, 1e-2, 1.0), 1e-2, LAMBDA_EXTENSION, 0) is None
+    rising = extended_sweep(lambda lam: lam, (1e-4, 1.0), 1e-4, LAMBDA_EXTENSION)
+    assert sorted(rising) == [1e-4, 1.0, 100.0, 1e4]
+    # the bound holds: nothing past it
+    assert past_the_edge((1.0, 8.0), 8.0, GridExtension(2.0, 1.0, 12.0), 0) is None
+    with pytest.raises(ValueError, match="factor > 1"):
+        GridExtension(1.0, 0.0, 1.0)
 
 
 def test_a_recipe_that_tunes_nothing_evaluates_nothing():

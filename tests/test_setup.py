@@ -4,6 +4,7 @@ the expert do under them, the identity changing nothing, and the set-up travelli
 import dataclasses
 import json
 import math
+import time
 
 import numpy as np
 import pytest
@@ -283,6 +284,19 @@ def test_reproduce_runs_in_a_setup_and_a_run_keeps_its_setup(debug_generalist, t
     with pytest.raises(KeyError, match="unknown set-up"):
         reproduce(dataclasses.replace(cfg, setup="lab", out=tmp_path / "other"))
     assert not (tmp_path / "other").exists()
+
+
+def test_reproduce_runs_benchmark_v2_unless_told_and_names_another_setups_run_directory(tmp_path):
+    from delock.reproduce import ReproduceConfig
+    from delock.suites.registry import get_suite
+
+    v2 = ReproduceConfig().resolved()
+    assert v2.setup == get_suite("tabletop").benchmark_setup == "deployment"
+    assert v2.out.name == time.strftime("%Y-%m-%d")
+    v1 = ReproduceConfig(setup="default", quick=True).resolved()
+    assert v1.setup == "default" and v1.out.name == time.strftime("%Y-%m-%d") + "-default-quick"
+    # a suite without set-ups keeps its default: LIBERO's scenes as the benchmark renders them
+    assert ReproduceConfig(suite="libero", base=tmp_path).resolved().setup == "default"
 
 
 def test_a_moved_camera_shows_the_default_image_turned_zoomed_and_shifted():

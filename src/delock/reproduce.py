@@ -13,7 +13,8 @@ copies it to runs/<job>/ with its own metadata, so each job is still one self-co
 Sharding and the worker pool split the run by training, so no two workers train the same one.
 
 Before the main jobs, λ is chosen on validation seeds (delock_no_cpg on `lam_tasks` for each λ of
-`lam_sweep`; every shard computes the same sweep, deterministically).
+`lam_sweep`, extended past an edge the choice lands on; every shard computes the same sweep,
+deterministically).
 """
 
 from __future__ import annotations
@@ -63,15 +64,17 @@ class ReproduceConfig:
     analysis: bool = True          # attention (T3), counterfactual (T7), lock-in meter, probes (tabletop only)
     suite: str = DEFAULT_SUITE     # tabletop or libero (LIBERO: T1, T2, T5, T6; needs --base)
     sim_workers: int = 1           # simulator processes per job (LIBERO only; jobs already run in parallel)
-    # the suite's set-up every demo and evaluation is in (docs/suite.md "Set-ups"; "deployment": benchmark v2's
-    # candidate, which needs a generalist pre-trained over the training range to mean anything)
-    setup: str = "default"
+    # the suite's set-up every demo and evaluation is in (None: the suite's benchmark set-up, for the tabletop
+    # suite "deployment", benchmark v2; "default": the set-up the generalist was pre-trained in, benchmark v1)
+    setup: str | None = None
 
     def resolved(self) -> "ReproduceConfig":
         from delock.posttrain import DEFAULT_LAMBDA, GENERALIST, check_base, check_budget_overrides, posttrain_budget
 
         q = self.quick
         check_budget_overrides(self.steps, self.lr)
+        if self.setup is None:  # resolved first: another suite's path below resolves through the tabletop's
+            return dataclasses.replace(self, setup=get_suite(self.suite).benchmark_setup or "default").resolved()
         if self.suite != DEFAULT_SUITE:
             return self._resolved_other_suite(check_base)
         return dataclasses.replace(
@@ -85,9 +88,13 @@ class ReproduceConfig:
             lam=DEFAULT_LAMBDA if self.lam is None else self.lam,
             lam_sweep=() if q or self.lam is not None else self.lam_sweep,
             guidance_scales=(1.0, 2.0) if q and self.guidance_scales == ReproduceConfig.guidance_scales else self.guidance_scales,
-            out=self.out or Path("results") / (time.strftime("%Y-%m-%d") + ("-quick" if q else "")),
+            out=self.out or Path("results") / (time.strftime("%Y-%m-%d") + self._setup_suffix() + ("-quick" if q else "")),
             base=self.base or GENERALIST,
         )
+
+    def _setup_suffix(self) -> str:
+        """The default run directory names a set-up other than the suite's benchmark set-up."""
+        return "" if self.setup == (get_suite(self.suite).benchmark_setup or "default") else f"-{self.setup}"
 
     def _resolved_other_suite(self, check_base) -> "ReproduceConfig":
         """The same defaults on another suite's tasks; its generalist must be given (--base), and the
@@ -285,18 +292,36 @@ def base_results(cfg: ReproduceConfig) -> dict:
     return out
 
 
-def choose_lambda(out: Path, cfg: ReproduceConfig) -> float:
-    """λ with the best mean validation success over the sweep tasks (ties: the smaller λ)."""
+def choose_lambda(out: Path, cfg: ReproduceConfig, grid: tuple[float, ...] | None = None) -> float:
+    """λ with the best mean validation success over the sweep tasks (ties: the smaller λ), over
+    `grid` (default: the configured sweep; the run passes it extended past an edge)."""
     from delock.selection import choose
 
+    grid = tuple(cfg.lam_sweep) if grid is None else grid
     scores = {}
-    for lam in cfg.lam_sweep:
+    for lam in grid:
         rows = [read_json(Path(out) / "jobs" / Job("delock_no_cpg", t, 0, lam).path) for t in cfg.lam_tasks]
         scores[lam] = sum(r["validation"] for r in rows) / len(rows)
-    chosen = choose(scores, prefer=min(cfg.lam_sweep))
+    chosen = choose(scores, prefer=min(grid))
     atomic_write_json(Path(out) / "lam_sweep.json", {"scores": {f"{k:g}": v for k, v in scores.items()},
                                                       "tasks": list(cfg.lam_tasks), "chosen": chosen})
     return chosen
+
+
+def sweep_lambda(out: Path, cfg: ReproduceConfig) -> float:
+    """The λ sweep, extended past whichever edge its choice lands on (`selection.LAMBDA_EXTENSION`)
+    until the choice lies inside; deterministic, so every shard extends it alike."""
+    from delock.selection import LAMBDA_EXTENSION, past_the_edge
+
+    grid, added = tuple(cfg.lam_sweep), 0
+    while True:
+        _run_jobs([Job("delock_no_cpg", t, 0, lam) for t in cfg.lam_tasks for lam in grid], cfg, out, "λ sweep")
+        chosen = choose_lambda(out, cfg, grid)
+        nxt = past_the_edge(grid, chosen, LAMBDA_EXTENSION, added)
+        if nxt is None:
+            return chosen
+        print(f"λ = {chosen:g} is at the edge of {', '.join(f'{x:g}' for x in grid)}: trying {nxt:g}")
+        grid, added = grid + (nxt,), added + 1
 
 
 def _run_jobs(jobs: list[Job], cfg: ReproduceConfig, out: Path, desc: str) -> None:
@@ -366,9 +391,7 @@ def run(cfg: ReproduceConfig) -> Path:
         if cfg.shard_index()[0] == 0:
             base_results(cfg)
         if cfg.lam_sweep and any(get_recipe(r).vision == "anchored" for r in cfg.recipes):
-            sweep_jobs = [Job("delock_no_cpg", t, 0, lam) for t in cfg.lam_tasks for lam in cfg.lam_sweep]
-            _run_jobs(sweep_jobs, cfg, out, "λ sweep")
-            choose_lambda(out, cfg)
+            sweep_lambda(out, cfg)
     if (out / "lam_sweep.json").exists():
         cfg = dataclasses.replace(cfg, lam=read_json(out / "lam_sweep.json")["chosen"])
         print(f"λ chosen on validation seeds: {cfg.lam:g}")

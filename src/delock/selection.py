@@ -2,7 +2,8 @@
 
 The recipe says what it tunes (`Recipe.cpg`: w over the guidance scales, on the novel prompts;
 `Recipe.merge_alphas`: α over its grid, on every condition); the benchmark's λ is chosen once per
-run from a sweep of delock_no_cpg (`choose`, ties to the smallest λ). Every choice is made on
+run from a sweep of delock_no_cpg (`choose`, ties to the smallest λ). A w or λ chosen at the edge of
+its grid extends the grid (`extended_sweep`: w upward, λ both ways) until the choice lies inside. Every choice is made on
 validation seeds and ties go to the safe value (w = 1, α = 1: the unmerged fine-tune), so the
 test seeds only ever report it.
 """
@@ -46,6 +47,50 @@ def choose(scores: dict[float, float], prefer: float) -> float:
     return max(scores, key=lambda k: (round(scores[k], 9), -abs(k - prefer)))
 
 
+@dataclass(frozen=True)
+class GridExtension:
+    """How a grid grows when its choice lands on an edge: one value `factor` times past the largest
+    (or 1/`factor` before the smallest), within [low, high], at most `limit` values in all."""
+
+    factor: float
+    low: float
+    high: float
+    limit: int = 2
+
+    def __post_init__(self) -> None:
+        if not (self.factor > 1 and 0 <= self.low < self.high and self.limit >= 0):
+            raise ValueError(f"a grid extension needs factor > 1, 0 <= low < high, limit >= 0: {self}")
+
+
+# CPG's w grows upward only: w = 1 (plain sampling) is its lower bound, not an edge to pass.
+W_EXTENSION = GridExtension(factor=2.0, low=1.0, high=12.0)
+# the anchor's λ, a decade-spaced grid: two more decades either way at most
+LAMBDA_EXTENSION = GridExtension(factor=100.0, low=1e-10, high=1e4)
+
+
+def past_the_edge(grid: Sequence[float], chosen: float, extension: GridExtension, added: int) -> float | None:
+    """The next value to try when `chosen` sits on an edge of `grid` (None: inside the grid, at a
+    bound of the extension, or `added` values already tried). Pure."""
+    if added >= extension.limit or len(grid) < 2:
+        return None
+    if chosen == max(grid) and chosen * extension.factor <= extension.high:
+        return chosen * extension.factor
+    if chosen == min(grid) and chosen / extension.factor >= extension.low and chosen > extension.low:
+        return chosen / extension.factor
+    return None
+
+
+def extended_sweep(score: Any, grid: Sequence[float], prefer: float, extension: GridExtension) -> dict[float, float]:
+    """`score(value)` over `grid`, then past whichever edge the choice lands on, until it lands inside
+    (or the extension's bounds or limit): a value chosen at the edge of its grid is not a choice."""
+    scores = {v: score(v) for v in grid}
+    added = 0
+    while (nxt := past_the_edge(sorted(scores), choose(scores, prefer), extension, added)) is not None:
+        scores[nxt] = score(nxt)
+        added += 1
+    return scores
+
+
 def success_rate(results) -> float:
     return sum(r.successes for r in results) / sum(r.trials for r in results)
 
@@ -77,7 +122,7 @@ def select(recipe: Recipe, policy: Any, base: Any, record, scales: Sequence[floa
     """Everything `recipe` tunes, chosen on `trials` validation trials per condition."""
     w, sweep = 1.0, None
     if recipe.cpg and novel_conditions(record.task):
-        sweep = guidance_sweep(policy, record, scales, trials)
+        sweep = extended_sweep(lambda w: guidance_sweep(policy, record, (w,), trials)[w], scales, 1.0, W_EXTENSION)
         w = choose(sweep, prefer=1.0)
     alpha, scores = None, None
     if recipe.merge_alphas:

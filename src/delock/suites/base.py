@@ -25,6 +25,8 @@ class Suite(Protocol):
     # the privileged labels its demos carry for co-training losses (DemoDataset fields:
     # "grounding", "objects", "goal_places"), so a loss that needs one is refused before any data
     demo_labels: frozenset[str]
+    # the set-up `delock reproduce` runs the benchmark in unless told (None: the suite's default)
+    benchmark_setup: str | None
 
     def check_available(self) -> None:
         """Raise ImportError with the install command when the suite's extra is missing."""

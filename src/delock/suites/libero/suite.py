@@ -17,6 +17,7 @@ class LiberoSuite:
     commands: dict = field(default_factory=lambda: {"suite show": "delock.suites.libero.show:ShowConfig:run"})
     default_instructions_per_scene: int = 1
     demo_labels: frozenset = frozenset()
+    benchmark_setup: str | None = None  # LIBERO's scenes as the benchmark renders them
 
     def check_available(self) -> None:
         from delock.suites.libero import available

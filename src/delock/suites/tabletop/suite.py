@@ -30,6 +30,8 @@ class TabletopSuite:
     commands: dict = field(default_factory=lambda: {"suite show": "delock.suites.tabletop.show:ShowConfig:run"})
     default_instructions_per_scene: int = 2
     demo_labels: frozenset = frozenset({"grounding", "objects", "goal_places"})
+    # benchmark v2: post-training in a set-up outside the generalist's training range (docs/suite.md "Set-ups")
+    benchmark_setup: str | None = "deployment"
 
     def check_available(self) -> None:
         return None
