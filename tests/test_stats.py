@@ -61,3 +61,26 @@ def test_the_pairwise_table_pairs_trials_by_condition_and_test_seed():
     assert cells[3] == cells[2]                       # concept (T2's colour words) is all of it here
     assert cells[4] == "–" and cells[5] == "–"        # no spatial or OOD condition in these jobs
     assert cells[6].endswith("level") and cells[6].startswith("+0.0")
+
+
+def test_the_claims_table_reads_each_claim_on_its_pair_and_says_holds_reversed_or_level():
+    from delock.report import CLAIMS, claims_table
+
+    ahead = {k: 1 for k in range(10)}
+    behind = {k: int(k < 2) for k in range(10)}
+    jobs = []
+    for s in range(3):  # (b) on T2's colour word: the anchor ahead on every seed; (d) frozen level with it
+        jobs.append(_job("delock_no_cpg", s, {"novel_red": ahead}))
+        jobs.append(_job("no_vis_anchor", s, {"novel_red": behind}))
+        jobs.append(_job("frozen_vis", s, {"novel_red": ahead}))
+    rows = {line.split("|")[1].strip()[:3]: [c.strip() for c in line.strip("|").split("|")]
+            for line in claims_table(jobs, ("T2",), samples=500).splitlines()[2:]}
+    assert set(rows) == {c.label for c in CLAIMS}
+    assert rows["(b)"][2].startswith("+80.0 [") and rows["(b)"][3:] == ["3", "holds"]
+    assert rows["(d)"][2].startswith("+0.0") and rows["(d)"][4] == "level"
+    assert rows["(a)"][2:] == ["–", "–", "–"] and rows["(c)"][2:] == ["–", "–", "–"]  # recipes not in the run
+    two = [j for j in jobs if j["job"]["seed"] < 2]  # two seeds never carry a claim
+    assert claims_table(two, ("T2",), samples=500).splitlines()[3].endswith("| 2 | level |")
+    reversed_ = [_job("delock_no_cpg", s, {"novel_red": behind}) for s in range(3)] + \
+        [_job("no_vis_anchor", s, {"novel_red": ahead}) for s in range(3)]
+    assert "| reversed |" in claims_table(reversed_, ("T2",), samples=500)

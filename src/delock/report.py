@@ -11,6 +11,7 @@ import json
 import statistics
 import time
 from collections import defaultdict
+from dataclasses import dataclass
 from pathlib import Path
 
 from delock.analysis.plots import pyplot
@@ -200,6 +201,50 @@ def pairwise_table(jobs: list[dict], tasks, samples: int = 4000) -> str:
     return "\n".join(lines)
 
 
+@dataclass(frozen=True)
+class Claim:
+    """One of the benchmark's claims as a paired comparison: `a` − `b` on `column` should be > 0."""
+
+    label: str
+    statement: str
+    a: str
+    b: str
+    column: str
+
+
+# The paper's claims, each read on one pairwise cell (docs/results.md reads them per run).
+CLAIMS = (
+    Claim("(a)", "plain SFT locks in: the broad-data reference follows the novel prompts more",
+          "generalist_reference", "sft", "novel"),
+    Claim("(b)", "the vision anchor preserves concept steering", "delock_no_cpg", "no_vis_anchor", "concept"),
+    Claim("(c)", "CPG fixes spatial lock-in", "delock", "delock_no_cpg", "spatial"),
+    Claim("(d)", "frozen vision is worse than an anchored one", "delock_no_cpg", "frozen_vis", "novel"),
+)
+
+
+def claim_verdict(d) -> str:
+    """"holds" / "reversed" where the paired interval excludes 0 with >= 3 seeds, else "level"."""
+    return {"A": "holds", "B": "reversed", "level": "level"}[d.verdict]
+
+
+def claims_table(jobs: list[dict], tasks, samples: int = 4000) -> str:
+    """Each claim of `CLAIMS`: its paired difference (percentage points) with the 95% interval
+    and whether it holds, is reversed, or is level ("–": a recipe the run does not have)."""
+    from delock.stats import paired_bootstrap
+
+    lines = ["| claim | A − B on | difference [95%] | seeds | reading |", "|---|---|---|---|---|"]
+    for c in CLAIMS:
+        diffs = paired_trials(jobs, c.a, c.b, c.column, tasks)
+        head = f"| {c.label} {c.statement} | {c.a} − {c.b}, {c.column} |"
+        if not diffs:
+            lines.append(head + " – | – | – |")
+            continue
+        d = paired_bootstrap(diffs, samples=samples)
+        lines.append(head + f" {100 * d.mean:+.1f} [{100 * d.low:+.1f}, {100 * d.high:+.1f}] | {d.seeds} | "
+                     f"{claim_verdict(d)} |")
+    return "\n".join(lines)
+
+
 def write_report(out: Path, cfg, wall_seconds: float | None = None) -> str:
     out = Path(out)
     jobs = load_jobs(out)
@@ -235,6 +280,9 @@ def write_report(out: Path, cfg, wall_seconds: float | None = None) -> str:
              "Two-stage bootstrap: training seeds within each task, then trials (`delock.stats`). A recipe is "
              "named ahead only where the interval excludes 0 and there are at least 3 training seeds.\n",
              pairwise_table(jobs, cfg.tasks),
+             "\n## The benchmark's claims, read on this run (the pairwise differences above; "
+             "\"holds\" needs >= 3 training seeds and an interval above 0)\n",
+             claims_table(jobs, cfg.tasks),
              "\n## Hyperparameters chosen on validation seeds\n",
              lambda_line(out),
              selection_table(jobs)]
