@@ -14,6 +14,9 @@ def test_each_set_up_has_a_budget_and_an_unlisted_one_gets_the_defaults():
     assert posttrain_budget(None) == posttrain_budget("default") == POSTTRAIN_BUDGETS["default"]
     assert (posttrain_budget("default").steps, posttrain_budget("default").lr) == (1000, 1e-3)  # the v1–v7 benchmark's
     assert posttrain_budget("no such set-up") == POSTTRAIN_BUDGETS["default"]
+    # a candidate or stored set-up (a mapping, as `setup_calibration --override` passes one) by its name
+    assert posttrain_budget({"name": "deployment", "light": 0.85}) == posttrain_budget("deployment")
+    assert posttrain_budget({"name": "deployment+rotation_deg=15"}) == POSTTRAIN_BUDGETS["default"]
     for budget in POSTTRAIN_BUDGETS.values():
         assert budget.where  # each names the study that chose it
     with pytest.raises(ValueError, match="steps > 0 and lr > 0"):

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -63,9 +64,11 @@ def check_budget_overrides(steps: int | None, lr: float | None) -> None:
         raise ValueError(f"lr must be > 0 (or None: the set-up's budget), got {lr!r}")
 
 
-def posttrain_budget(setup: str | None) -> PosttrainBudget:
-    """The budget of a set-up by name (None: the suite's default)."""
-    return POSTTRAIN_BUDGETS.get(setup or "default", POSTTRAIN_BUDGETS["default"])
+def posttrain_budget(setup: str | Mapping | None) -> PosttrainBudget:
+    """The budget of a set-up by name, or of a stored or candidate set-up (a mapping) by its
+    "name" (None: the suite's default); an unlisted one gets the default's."""
+    name = setup.get("name") if isinstance(setup, Mapping) else setup
+    return POSTTRAIN_BUDGETS.get(name or "default", POSTTRAIN_BUDGETS["default"])
 
 
 # The vision anchor's λ that the benchmark chose on validation seeds for the shipped generalist at
