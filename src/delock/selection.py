@@ -2,10 +2,10 @@
 
 The recipe says what it tunes (`Recipe.cpg`: w over the guidance scales, on the novel prompts;
 `Recipe.merge_alphas`: α over its grid, on every condition); the benchmark's λ is chosen once per
-run from a sweep of delock_no_cpg (`choose`, ties to the smallest λ). A w or λ chosen at the edge of
-its grid extends the grid (`extended_sweep`: w upward, λ both ways) until the choice lies inside. Every choice is made on
-validation seeds and ties go to the safe value (w = 1, α = 1: the unmerged fine-tune), so the
-test seeds only ever report it.
+run from a sweep of delock_no_cpg (`choose`, ties to the smallest λ). A w or λ chosen at the edge
+of its grid extends the grid (`extended_sweep`: w upward, λ both ways) until the choice lies
+inside. Every choice is made on validation seeds and ties go to the safe value (w = 1, α = 1: the
+unmerged fine-tune), so the test seeds only ever report it.
 """
 
 from __future__ import annotations
@@ -64,7 +64,7 @@ class GridExtension:
 
 # CPG's w grows upward only: w = 1 (plain sampling) is its lower bound, not an edge to pass.
 W_EXTENSION = GridExtension(factor=2.0, low=1.0, high=12.0)
-# the anchor's λ, a decade-spaced grid: two more decades either way at most
+# the anchor's λ (a log-spaced grid): 100 times past an edge, two values at most
 LAMBDA_EXTENSION = GridExtension(factor=100.0, low=1e-10, high=1e4)
 
 
