@@ -13,6 +13,8 @@ from delock.reproduce import ReproduceConfig, check_budget
 def test_each_set_up_has_a_budget_and_an_unlisted_one_gets_the_defaults():
     assert posttrain_budget(None) == posttrain_budget("default") == POSTTRAIN_BUDGETS["default"]
     assert (posttrain_budget("default").steps, posttrain_budget("default").lr) == (1000, 1e-3)  # the v1–v7 benchmark's
+    # benchmark v2's: chosen with SFT on v7, its check met on v8 (docs/model_card.md)
+    assert (posttrain_budget("deployment").steps, posttrain_budget("deployment").lr) == (2000, 3e-4)
     assert posttrain_budget("no such set-up") == POSTTRAIN_BUDGETS["default"]
     # a candidate or stored set-up (a mapping, as `setup_calibration --override` passes one) by its name
     assert posttrain_budget({"name": "deployment", "light": 0.85}) == posttrain_budget("deployment")

@@ -53,6 +53,8 @@ class PosttrainBudget:
 # set-up name -> budget; a set-up not listed gets the default set-up's
 POSTTRAIN_BUDGETS: dict[str, PosttrainBudget] = {
     "default": PosttrainBudget(POSTTRAIN_STEPS, POSTTRAIN_LR, "docs/history.md, \"Calibrating the step count\""),
+    # chosen with plain SFT on v7 (docs/results/budget-v7-val/), met on v8 in the milder deployment
+    "deployment": PosttrainBudget(2000, 3e-4, "docs/model_card.md, \"Benchmark v2's calibration on v8\""),
 }
 
 

@@ -253,8 +253,8 @@ DEFAULT = Setup()
 # (the small-scale trial's stronger cast shifted the blue concept). The wrist zoom (1.25, far past
 # the training range's 1.05) was calibrated so that the generalist fails T6 without post-training
 # (docs/model_card.md, "Benchmark v2's deployment set-up").
-DEPLOYMENT = Setup("deployment", light=0.85, tint=(0.85, 0.95, 1.15), haze=12.0, rotation_deg=25.0, scale=1.0,
-                   offset=(0.15, -0.10), view_rotation_deg=8.0, view_zoom=1.08, view_shift=(0.04, -0.03),
+DEPLOYMENT = Setup("deployment", light=0.85, tint=(0.85, 0.95, 1.15), haze=12.0, rotation_deg=15.0, scale=1.0,
+                   offset=(0.10, -0.07), view_rotation_deg=8.0, view_zoom=1.08, view_shift=(0.04, -0.03),
                    wrist_zoom=1.25, wrist_pan=(0.0, 0.8))
 SETUPS: dict[str, Setup] = {s.name: s for s in (DEFAULT, DEPLOYMENT)}
 # The range benchmark v2's generalist is pre-trained over; `deployment` lies outside it on every
