@@ -96,3 +96,19 @@ def test_publish_names_the_runs_commits_and_drops_machine_paths(tmp_path):
     (run / "invocations.json").unlink()
     publish(PublishConfig(run=run, to=to, force=True))
     assert "commit not recorded" in (to / "README.md").read_text()
+
+
+def test_publish_copies_json_compact_and_counts_it_as_copied(tmp_path):
+    """A three-seed run's per-trial records are half indentation: the copy keeps every value,
+    without it, and the size cap counts what is copied (refused before this change: 1.3 MB indented)."""
+    run = _run(tmp_path)
+    trials = [{"seed": 900000 + i, "success": bool(i % 3), "acted_on": "left plate"} for i in range(12_000)]
+    report = {"jobs": [{"task": "T6", "recipe": "sft", "per_trial": trials}]}
+    (run / "results.json").write_text(json.dumps(report, indent=2, sort_keys=True))
+    assert (run / "results.json").stat().st_size > 1.2 * 2**20
+    to = tmp_path / "compact"
+    publish(PublishConfig(run=run, to=to, max_mb=1))
+    copied = (to / "results.json").read_text()
+    assert json.loads(copied) == report and "\n " not in copied and len(copied) < 0.8 * 2**20
+    record = json.loads((to / "provenance.json").read_text())
+    assert record["bytes"] == sum((to / f).stat().st_size for f in record["files"])

@@ -4,17 +4,19 @@ A `delock reproduce` directory holds its tables and JSON beside the post-trained
 The docs may cite only what is committed, so this copies the evidence, and nothing else, into a
 folder of the repository: `tables.md`, `results.json`, `config.json`, λ's sweep, every per-job
 JSON, the figures and the analysis files; never `trainings/` or `runs/` (the checkpoints) or any
-weights. It adds
+weights. JSON files are copied compact (the same value, without the indentation that makes up half
+of a three-seed run's per-trial records). It adds
 `provenance.json` and a `README.md` that say which run, commits (the run's, from its
 `invocations.json`, and the one it was published at), machine and date; absolute paths into the
 checkout are rewritten as relative ones. Refused before
 anything is written: a folder that is not a finished reproduce run, a destination that exists
-(unless `--force`), evidence over `--max-mb` (the issue's cap for a run: 5 MB). The copy is
+(unless `--force`), evidence over `--max-mb` (the issue's cap for a run: 5 MB; counted as copied). The copy is
 written beside the destination and moved into place whole.
 """
 
 from __future__ import annotations
 
+import json
 import os
 import shutil
 import subprocess
@@ -64,6 +66,19 @@ def evidence_files(run: Path) -> list[Path]:
     return out
 
 
+def published_bytes(path: Path) -> bytes | None:
+    """A JSON file's content as it is copied: the same value, compact; None for any other file
+    (copied byte for byte). A corrupt file is named here."""
+    if path.suffix != ".json":
+        return None
+    return (json.dumps(read_json(path), sort_keys=True, separators=(",", ":")) + "\n").encode()
+
+
+def published_size(path: Path) -> int:
+    compact = published_bytes(path)
+    return path.stat().st_size if compact is None else len(compact)
+
+
 def repo_root() -> Path:
     """The checkout the evidence is copied into (git's top level, else the working directory)."""
     try:
@@ -110,18 +125,22 @@ def publish(cfg: PublishConfig) -> Path:
     if to.resolve().is_relative_to(run.resolve()):
         raise ValueError(f"the destination {to} lies inside the run {run}")
     files = evidence_files(run)
-    size = sum((run / f).stat().st_size for f in files)
+    sizes = {f: published_size(run / f) for f in files}
+    size = sum(sizes.values())
     if size > cfg.max_mb * 2**20:
-        largest = sorted(files, key=lambda f: -(run / f).stat().st_size)[:5]
+        largest = sorted(files, key=lambda f: -sizes[f])[:5]
         raise ValueError(f"{run}'s evidence is {size / 2**20:.1f} MB, over --max-mb {cfg.max_mb:g}; largest: "
-                         + ", ".join(f"{f} ({(run / f).stat().st_size / 2**20:.1f} MB)" for f in largest))
+                         + ", ".join(f"{f} ({sizes[f] / 2**20:.1f} MB)" for f in largest))
     tmp = to.parent / f".{to.name}.publishing"
     shutil.rmtree(tmp, ignore_errors=True)
     source = Path(__file__).resolve().parents[2]  # the checkout delock runs from, when it is one
     roots = tuple(dict.fromkeys((repo_root(), *([source] if (source / "pyproject.toml").is_file() else []))))
     for rel in files:
         (tmp / rel).parent.mkdir(parents=True, exist_ok=True)
-        shutil.copy2(run / rel, tmp / rel)
+        if (compact := published_bytes(run / rel)) is None:
+            shutil.copy2(run / rel, tmp / rel)
+        else:
+            (tmp / rel).write_bytes(compact)
         without_root(tmp / rel, roots)
     commit, dirty = git_state()
     tables = (run / "tables.md").read_text()
