@@ -8,6 +8,7 @@ import torch
 
 from delock.backends.tiny import TinyVLA, TinyVLAConfig
 from delock.pretrain import vocabulary
+from delock.publish import PublishConfig, publish
 from delock.reproduce import ALL_RECIPES, ReproduceConfig
 from delock.reproduce import run as reproduce
 from delock.selection import LAMBDA_EXTENSION, past_the_edge
@@ -89,6 +90,18 @@ def test_reproduce_writes_complete_tables(generalist, tmp_path):
     invocations = json.loads((out / "invocations.json").read_text())["invocations"]
     assert [i["report_only"] for i in invocations] == [False, False, True]
     assert all("commit" in i and i["machine"] and i["started"].endswith("Z") for i in invocations)
+    assert "INCOMPLETE" not in rewritten and json.loads((out / "results.json").read_text())["missing_jobs"] == []
+    # a report of an unfinished run says so first and is not published (before, its header said nothing of it)
+    (out / "jobs" / "T6-sft-s0.json").rename(out / "T6-sft-s0.json.aside")
+    reproduce(dataclasses.replace(cfg, report_only=True))
+    partial = (out / "tables.md").read_text()
+    assert "**INCOMPLETE: 15 of 16 jobs**" in partial.split("## Table 2")[0] and "missing T6-sft-s0" in partial
+    assert json.loads((out / "results.json").read_text())["missing_jobs"] == ["T6-sft-s0"]
+    with pytest.raises(ValueError, match=r"lacks 1 job\(s\) \(T6-sft-s0\)"):
+        publish(PublishConfig(run=out, to=tmp_path / "published"))
+    (out / "T6-sft-s0.json.aside").rename(out / "jobs" / "T6-sft-s0.json")
+    reproduce(dataclasses.replace(cfg, report_only=True))
+    assert publish(PublishConfig(run=out, to=tmp_path / "published")).is_dir()
 
 
 def test_generalist_row_covers_a_widened_run(generalist, tmp_path):

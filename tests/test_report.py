@@ -2,8 +2,10 @@
 
 import pytest
 
-from delock.report import (NothingToPlot, collect, lockin_table, markdown_table, per_seed_table, plot_success_bars,
-                           summary_table)
+from types import SimpleNamespace
+
+from delock.report import (NothingToPlot, collect, lockin_table, markdown_table, missing_jobs, per_seed_table,
+                           plot_success_bars, summary_table)
 
 
 def _job(recipe, seed, task, novel, trained, trials=20):
@@ -60,3 +62,13 @@ def test_success_bars_plot_seeds_with_equal_rates_and_refuse_an_empty_run(tmp_pa
     assert (tmp_path / "bars.png").stat().st_size > 0
     with pytest.raises(NothingToPlot):
         plot_success_bars({}, tmp_path / "empty.png")
+
+
+def test_missing_jobs_names_the_runs_jobs_without_a_result():
+    """A run in progress (or shards not all merged) sums each recipe over different tasks and seeds:
+    the report names what is missing (jobs of another task or recipe left in the folder do not count)."""
+    cfg = SimpleNamespace(seeds=2, tasks=("T5", "T6"), recipes=("sft", "delock"))
+    jobs = [_job(r, s, t, 1, 1) for s in (0, 1) for t in ("T5", "T6") for r in ("sft", "delock")]
+    assert missing_jobs(jobs, cfg) == []
+    partial = [j for j in jobs if (j["job"]["seed"], j["job"]["task"]) != (1, "T6")] + [_job("retain", 0, "T8", 1, 1)]
+    assert missing_jobs(partial, cfg) == ["T6-sft-s1", "T6-delock-s1"]

@@ -9,7 +9,8 @@ of a three-seed run's per-trial records). It adds
 `provenance.json` and a `README.md` that say which run, commits (the run's, from its
 `invocations.json`, and the one it was published at), machine and date; absolute paths into the
 checkout are rewritten as relative ones. Refused before
-anything is written: a folder that is not a finished reproduce run, a destination that exists
+anything is written: a folder that is not a finished reproduce run (no report, or one that lacks
+jobs), a destination that exists
 (unless `--force`), evidence over `--max-mb` (the issue's cap for a run: 5 MB; counted as copied). The copy is
 written beside the destination and moved into place whole.
 """
@@ -114,7 +115,11 @@ def check_run(run: Path) -> None:
     if missing:
         raise ValueError(f"{run} is not a finished `delock reproduce` run: no {', '.join(missing)} "
                          "(a run still in progress, or another folder)")
-    read_json(run / "results.json")  # a corrupt report is named here, not copied
+    report = read_json(run / "results.json")  # a corrupt report is named here, not copied
+    if missing := report.get("missing_jobs"):  # reports from before the key are of finished runs
+        raise ValueError(f"{run} is not a finished `delock reproduce` run: its report lacks {len(missing)} job(s) "
+                         f"({', '.join(missing[:3])}{', ...' if len(missing) > 3 else ''}); finish or merge it, then "
+                         "`delock reproduce --report-only`")
 
 
 def publish(cfg: PublishConfig) -> Path:

@@ -30,6 +30,14 @@ def load_jobs(out: Path) -> list[dict]:
     return [json.loads(p.read_text()) for p in sorted((Path(out) / "jobs").glob("*.json"))]
 
 
+def missing_jobs(jobs: list[dict], cfg) -> list[str]:
+    """The run's (recipe, task, seed) jobs with no result yet, by name (a run in progress, or shards
+    not all merged): its tables then sum each recipe over different tasks and seeds."""
+    have = {(j["job"]["recipe"], j["job"]["task"], j["job"]["seed"]) for j in jobs}
+    return [f"{t}-{r}-s{s}" for s in range(cfg.seeds) for t in cfg.tasks for r in cfg.recipes
+            if (r, t, s) not in have]
+
+
 def job_seconds(out: Path) -> float:
     """Compute time recorded by every finished job (post-training, selection, evaluation), λ sweep included."""
     return sum(json.loads(p.read_text()).get("total_seconds", 0.0) for p in (Path(out) / "jobs").rglob("*.json"))
@@ -264,6 +272,12 @@ def write_report(out: Path, cfg, wall_seconds: float | None = None) -> str:
               + (f", wall {wall_seconds / 60:.1f} min this invocation" if wall_seconds is not None else "")
               # A resumed run's wall time misses finished jobs: their own recorded time is summed too.
               + f", job time {job_seconds(out) / 60:.1f} min (sum over all jobs, λ sweep included)\n")
+    missing = missing_jobs(jobs, cfg)
+    if missing:  # said first: such tables are not a run's result
+        expected = cfg.seeds * len(cfg.tasks) * len(cfg.recipes)
+        header += (f"\n**INCOMPLETE: {expected - len(missing)} of {expected} jobs** (a run in progress or shards not "
+                   f"all merged; missing {', '.join(missing[:3])}{', ...' if len(missing) > 3 else ''}): each recipe's "
+                   "sums cover different tasks and seeds, so these are not the run's numbers.\n")
     parts = [header,
              "## Table 2: novel prompts (T2–T8) and OOD locations (T1, T4) — successes on test seeds\n",
              markdown_table(cells, "table2"),
@@ -288,7 +302,8 @@ def write_report(out: Path, cfg, wall_seconds: float | None = None) -> str:
              selection_table(jobs)]
     text = "\n".join(parts) + "\n"
     atomic_write_bytes(out / "tables.md", text.encode())
-    atomic_write_json(out / "results.json", {"config": {k: str(v) for k, v in vars(cfg).items()}, "jobs": jobs})
+    atomic_write_json(out / "results.json", {"config": {k: str(v) for k, v in vars(cfg).items()},
+                                             "missing_jobs": missing, "jobs": jobs})
     for plot, name in ((lambda p: plot_success_bars(cells, p), "success_bars.png"),
                        (lambda p: plot_guidance_sweep(jobs, p), "guidance_sweep.png"),
                        (lambda p: plot_lambda_sweep(out, p), "lambda_sweep.png")):
