@@ -75,11 +75,6 @@ def published_bytes(path: Path) -> bytes | None:
     return (json.dumps(read_json(path), sort_keys=True, separators=(",", ":")) + "\n").encode()
 
 
-def published_size(path: Path) -> int:
-    compact = published_bytes(path)
-    return path.stat().st_size if compact is None else len(compact)
-
-
 def repo_root() -> Path:
     """The checkout the evidence is copied into (git's top level, else the working directory)."""
     try:
@@ -130,7 +125,8 @@ def publish(cfg: PublishConfig) -> Path:
     if to.resolve().is_relative_to(run.resolve()):
         raise ValueError(f"the destination {to} lies inside the run {run}")
     files = evidence_files(run)
-    sizes = {f: published_size(run / f) for f in files}
+    compact = {f: published_bytes(run / f) for f in files}  # read once: sized here, written below
+    sizes = {f: (run / f).stat().st_size if c is None else len(c) for f, c in compact.items()}
     size = sum(sizes.values())
     if size > cfg.max_mb * 2**20:
         largest = sorted(files, key=lambda f: -sizes[f])[:5]
@@ -142,10 +138,10 @@ def publish(cfg: PublishConfig) -> Path:
     roots = tuple(dict.fromkeys((repo_root(), *([source] if (source / "pyproject.toml").is_file() else []))))
     for rel in files:
         (tmp / rel).parent.mkdir(parents=True, exist_ok=True)
-        if (compact := published_bytes(run / rel)) is None:
+        if compact[rel] is None:
             shutil.copy2(run / rel, tmp / rel)
         else:
-            (tmp / rel).write_bytes(compact)
+            (tmp / rel).write_bytes(compact[rel])
         without_root(tmp / rel, roots)
     commit, dirty = git_state()
     tables = (run / "tables.md").read_text()
