@@ -2,11 +2,12 @@
 bad input refused before anything is written."""
 
 import json
+import shutil
 
 import pytest
 
 from delock.cli import main
-from delock.publish import PublishConfig, evidence_files, publish, repo_root
+from delock.publish import PublishConfig, evidence_files, publish, repo_root, unfinished_jobs
 from delock.run import record_invocation
 
 
@@ -112,3 +113,42 @@ def test_publish_copies_json_compact_and_counts_it_as_copied(tmp_path):
     assert json.loads(copied) == report and "\n " not in copied and len(copied) < 0.8 * 2**20
     record = json.loads((to / "provenance.json").read_text())
     assert record["bytes"] == sum((to / f).stat().st_size for f in record["files"])
+
+
+def test_an_unfinished_run_is_published_only_as_in_progress_and_resumes_from_the_copy(tmp_path):
+    """A run too long for one machine's session: its finished jobs and state are committed under a
+    README that says it is no result, and a run directory made from the copy skips those jobs."""
+    from delock.reproduce import Job
+
+    run = _run(tmp_path)
+    cfg = {"seeds": 2, "tasks": ["T2"], "recipes": ["sft"], "quick": True}
+    (run / "config.json").write_text(json.dumps(cfg))
+    (run / "jobs" / "T2-sft-s0.json").write_text(json.dumps({"job": {"recipe": "sft", "task": "T2", "seed": 0},
+                                                              "conditions": []}, indent=2))
+    (run / "results.json").write_text(json.dumps({"missing_jobs": ["T2-sft-s1"]}))  # a stale partial report
+    to = tmp_path / "docs" / "results" / "v2-in-progress"
+    with pytest.raises(ValueError, match="lacks 1 job"):  # without the flag: refused, as before
+        publish(PublishConfig(run=run, to=to))
+    main(["publish", "--run", str(run), "--to", str(to), "--in-progress"])
+    copied = sorted(str(p.relative_to(to)) for p in to.rglob("*") if p.is_file())
+    assert copied == ["README.md", "config.json", "jobs/T2-sft-s0.json", "jobs/lam_sweep/T2-delock_no_cpg-s0-lam0.01.json",
+                      "provenance.json"]
+    readme = (to / "README.md").read_text()
+    assert "**IN PROGRESS: 1 job(s) missing**" in readme and "cite nothing" in readme and "--in-progress" in readme
+    assert json.loads((to / "provenance.json").read_text())["in_progress"] == {"missing_jobs": ["T2-sft-s1"]}
+    # back into a run directory: the published job counts as done, the copy's own README/provenance are not evidence
+    resumed = tmp_path / "results" / "resumed"
+    shutil.copytree(to, resumed)
+    # reproduce skips a job whose file exists at its path; the compact copy reads back as the same job
+    assert (resumed / "jobs" / Job("sft", "T2", 0).path).exists() and not (resumed / "jobs" / Job("sft", "T2", 1).path).exists()
+    assert unfinished_jobs(resumed) == ["T2-sft-s1"]
+    assert "README.md" not in [str(f) for f in evidence_files(resumed)]
+    # a finished run is not published as in progress; a folder that is no reproduce run is named
+    (run / "jobs" / "T2-sft-s1.json").write_text(json.dumps({"job": {"recipe": "sft", "task": "T2", "seed": 1},
+                                                              "conditions": []}))
+    with pytest.raises(ValueError, match="has every job: publish it without --in-progress"):
+        publish(PublishConfig(run=run, to=tmp_path / "again", in_progress=True))
+    (run / "config.json").write_text(json.dumps({"quick": True}))
+    with pytest.raises(ValueError, match="not a `delock reproduce` run"):
+        publish(PublishConfig(run=run, to=tmp_path / "again", in_progress=True))
+    assert not (tmp_path / "again").exists()

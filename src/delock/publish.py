@@ -13,6 +13,11 @@ anything is written: a folder that is not a finished reproduce run (no report, o
 jobs), a destination that exists
 (unless `--force`), evidence over `--max-mb` (the issue's cap for a run: 5 MB; counted as copied). The copy is
 written beside the destination and moved into place whole.
+
+`--in-progress` publishes an unfinished run instead (no report needed, only its `config.json`): its
+finished jobs, λ sweep and state, under a README that says at its top how many jobs are missing and
+that nothing in it is a result. It carries a run too long for one machine's session to the next:
+copy the folder back into a run directory and rerun the run's command; finished jobs are skipped.
 """
 
 from __future__ import annotations
@@ -24,8 +29,10 @@ import subprocess
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from types import SimpleNamespace
 
 from delock.checkpoint import atomic_write_json, read_json, replace_dir
+from delock.report import load_jobs, missing_jobs
 from delock.run import INVOCATIONS, git, git_state, machine_line
 
 # What a reproduce run writes that is not evidence: its trainings and runs (checkpoints, optimiser
@@ -33,6 +40,10 @@ from delock.run import INVOCATIONS, git, git_state, machine_line
 SKIPPED_DIRS: frozenset[str] = frozenset({"runs", "trainings"})
 SKIPPED_SUFFIXES: frozenset[str] = frozenset({".safetensors", ".pt", ".pth", ".bin", ".ckpt", ".npz", ".npy"})
 REQUIRED: tuple[str, ...] = ("results.json", "tables.md", "config.json")
+# What publish itself writes: a run resumed from an in-progress copy holds them; each publish writes its own.
+PUBLISHED: frozenset[str] = frozenset({"README.md", "provenance.json"})
+# What an unfinished run's report would say is no result yet: an in-progress publish leaves it out.
+REPORT_JSON: frozenset[str] = frozenset({"results.json", "analysis.json"})
 TEXT_SUFFIXES: frozenset[str] = frozenset({".json", ".md", ".txt", ".csv"})
 
 
@@ -48,6 +59,8 @@ class PublishConfig:
     """refuse evidence larger than this"""
     force: bool = False
     """replace an existing destination"""
+    in_progress: bool = False
+    """publish an unfinished run's finished jobs and state (to resume elsewhere), marked as no result"""
 
     def __post_init__(self) -> None:
         if not self.max_mb > 0:
@@ -63,8 +76,17 @@ def evidence_files(run: Path) -> list[Path]:
             continue
         if any(part.startswith(".") for part in rel.parts):  # half-written temporaries of atomic writes
             continue
+        if rel.name in PUBLISHED and len(rel.parts) == 1:
+            continue
         out.append(rel)
     return out
+
+
+def state_files(files: list[Path]) -> list[Path]:
+    """Of an unfinished run's files, the state a resume needs: the jobs and the run's own JSON
+    (configuration, budget, set-up, λ sweep, invocations); no report, tables or figures."""
+    return [f for f in files if f.parts[0] == "jobs" or (len(f.parts) == 1 and f.suffix == ".json"
+                                                          and f.name not in REPORT_JSON)]
 
 
 def published_bytes(path: Path) -> bytes | None:
@@ -103,6 +125,27 @@ def _run_date(tables: str) -> str | None:
     return None
 
 
+def unfinished_jobs(run: Path) -> list[str]:
+    """The (recipe, task, seed) jobs the run's configuration names that have no result yet."""
+    cfg = read_json(run / "config.json")
+    names = ("seeds", "tasks", "recipes")
+    if not all(k in cfg for k in names):
+        raise ValueError(f"{run}/config.json names no {', '.join(names)}: not a `delock reproduce` run")
+    return missing_jobs(load_jobs(run), SimpleNamespace(**{k: cfg[k] for k in names}))
+
+
+def check_unfinished(run: Path) -> list[str]:
+    """An in-progress publish: a reproduce run's directory with jobs still missing (returned)."""
+    if not run.is_dir():
+        raise FileNotFoundError(f"no run directory {run}")
+    if not (run / "config.json").is_file():
+        raise ValueError(f"{run} has no config.json: not a `delock reproduce` run")
+    if not (missing := unfinished_jobs(run)):
+        raise ValueError(f"{run} has every job: publish it without --in-progress "
+                         "(after `delock reproduce --report-only` writes its report)")
+    return missing
+
+
 def check_run(run: Path) -> None:
     if not run.is_dir():
         raise FileNotFoundError(f"no run directory {run}")
@@ -119,12 +162,14 @@ def check_run(run: Path) -> None:
 
 def publish(cfg: PublishConfig) -> Path:
     run, to = Path(cfg.run), Path(cfg.to)
-    check_run(run)
+    unfinished = check_unfinished(run) if cfg.in_progress else None
+    if unfinished is None:
+        check_run(run)
     if to.exists() and not cfg.force:
         raise FileExistsError(f"{to} exists; pass --force to replace it")
     if to.resolve().is_relative_to(run.resolve()):
         raise ValueError(f"the destination {to} lies inside the run {run}")
-    files = evidence_files(run)
+    files = evidence_files(run) if unfinished is None else state_files(evidence_files(run))
     compact = {f: published_bytes(run / f) for f in files}  # read once: sized here, written below
     sizes = {f: (run / f).stat().st_size if c is None else len(c) for f, c in compact.items()}
     size = sum(sizes.values())
@@ -144,23 +189,33 @@ def publish(cfg: PublishConfig) -> Path:
             (tmp / rel).write_bytes(compact[rel])
         without_root(tmp / rel, roots)
     commit, dirty = git_state()
-    tables = (run / "tables.md").read_text()
+    tables = (run / "tables.md").read_text() if (run / "tables.md").is_file() else ""
     invocations = read_json(tmp / INVOCATIONS)["invocations"] if (tmp / INVOCATIONS).exists() else []
     run_commits = list(dict.fromkeys(i["commit"] for i in invocations if i.get("commit")))
     record = {"run": str(run), "run_date": _run_date(tables), "run_commits": run_commits,
               "published": time.strftime("%Y-%m-%d"), "commit": commit, "uncommitted_changes": dirty,
               "machine": machine_line(), "config": read_json(tmp / "config.json"),
               "files": [str(f) for f in files], "bytes": size}
+    if unfinished is not None:
+        record["in_progress"] = {"missing_jobs": unfinished}
     atomic_write_json(tmp / "provenance.json", record)
     ran = (f"run at commit {', '.join(run_commits)} ({len(invocations)} invocation(s): `{INVOCATIONS}`)"
            if run_commits else "its commit not recorded (a run from before `invocations.json`)")
-    readme = (f"# {to.name}: a `delock reproduce` run's evidence\n\n"
-              f"Copied by `delock publish --run {run} --to {to}` from the run directory `{run}` (not committed: "
-              f"its checkpoints stay with it). Run date {record['run_date'] or 'unknown'}, {ran}; published "
-              f"{record['published']} at commit {commit or 'unknown'}"
-              f"{' with uncommitted changes' if dirty else ''}; machine: {record['machine']}. The run's "
-              f"resolved configuration is `config.json`; its tables `tables.md`; every job's JSON under "
-              f"`jobs/`; {len(files)} files, {size / 2**20:.2f} MB (`provenance.json`).\n")
+    readme = (f"# {to.name}: a `delock reproduce` run's evidence\n\n" if unfinished is None else
+              f"# {to.name}: an unfinished `delock reproduce` run\n\n**IN PROGRESS: {len(unfinished)} job(s) "
+              f"missing** (`provenance.json` names them). Nothing here is a result: cite nothing from it. It "
+              f"carries the finished jobs to the next machine: copy this folder into a run directory and rerun "
+              f"the run's command (`config.json`, `invocations.json`); finished jobs are skipped.\n\n")
+    started = [i["started"][:10] for i in invocations if i.get("started")]
+    run_date = record["run_date"] or (started[0] if started else None)
+    contents = ("its tables `tables.md`; every job's JSON under `jobs/`" if unfinished is None
+                else "its finished jobs' JSON under `jobs/`, no tables")
+    readme += (f"Copied by `delock publish --run {run} --to {to}{' --in-progress' if unfinished is not None else ''}` "
+               f"from the run directory `{run}` (not committed: its checkpoints stay with it). Run date "
+               f"{run_date or 'unknown'}, {ran}; published {record['published']} at commit {commit or 'unknown'}"
+               f"{' with uncommitted changes' if dirty else ''}; machine: {record['machine']}. The run's resolved "
+               f"configuration is `config.json`; {contents}; {len(files)} files, {size / 2**20:.2f} MB "
+               "(`provenance.json`).\n")
     (tmp / "README.md").write_text(readme)
     replace_dir(tmp, to)
     print(f"published {len(files)} files ({size / 2**20:.2f} MB) of {run} to {to}")
