@@ -97,3 +97,39 @@ def test_write_analysis_on_a_reproduce_dir(reproduce_dir):
     assert "## Probes" in out["probes_markdown"] and (reproduce_dir / "probes.md").read_text() == out["probes_markdown"]
     assert list(out["probes"]) == ["pretrained", "retain"]
     assert json.loads((reproduce_dir / "analysis.json").read_text())["meter"]["points"]
+
+
+def test_write_analysis_measures_in_the_runs_set_up_and_names_jobs_without_checkpoints(tmp_path):
+    """A benchmark v2 run's policies were post-trained and evaluated in the deployment set-up: the
+    analysis renders and simulates there too, the generalist included (before: the default set-up,
+    whatever the run's). A job whose checkpoint stayed on another machine is named, not a crash."""
+    from delock.suites.tabletop.setup import get_setup
+    from delock.suites.tabletop.suite import TABLETOP
+
+    deployment = TABLETOP.setup_record(get_setup("deployment"))
+    root = tmp_path / "v2"
+    debug_model(0).save_pretrained(root / "generalist", metadata={"kind": "generalist", "action_repr": "absolute"})
+    run = make_run(root, "T7", "delock", 1)
+    meta = {**json.loads((run / "metadata.json").read_text()), "setup": deployment}
+    atomic_write_json(run / "metadata.json", meta)
+    atomic_write_json(root / "setup.json", {"setup": "deployment", "record": deployment})
+    for task, recipe in (("T7", "delock"), ("T6", "sft")):  # T6-sft-s0: its job file only
+        atomic_write_json(root / "jobs" / f"{task}-{recipe}-s0.json",
+                          {"job": {"recipe": recipe, "task": task, "seed": 0}, "selection": {"guidance_scale": 2.0},
+                           "conditions": conditions([task], 4)})
+    job = json.loads((root / "jobs" / "T7-delock-s0.json").read_text())
+    assert load_job(root, job, debug_model(0)).suite_config.setup == get_setup("deployment")
+    assert load_checkpoint(root / "generalist").suite_config.setup == get_setup("default")
+    out = write_analysis(root, SimpleNamespace(base=root / "generalist", trials=2, guidance_scales=(1.0, 2.0)))
+    assert TABLETOP.setup(out["setup"]) == get_setup("deployment") and out["without_checkpoints"] == ["T6-sft-s0"]
+    assert {p["task"] for p in out["meter"]["points"]} == {"T7"} and out["counterfactual"]["checkpoint"] == "delock"
+    assert "1 ran elsewhere and left only their job files" in out["probes_markdown"]
+    # the attention command compares rows in one set-up: the run's, unless --setup names one
+    gen = str(root / "generalist")
+    main(["analyze", "attention", "--checkpoint", gen, "--compare", str(run), "--scenes", "2", "--out", str(tmp_path / "a.png")])
+    assert TABLETOP.setup(json.loads((tmp_path / "a.json").read_text())["setup"]) == get_setup("deployment")
+    main(["analyze", "attention", "--checkpoint", gen, "--compare", str(run), "--scenes", "2", "--setup", "default",
+          "--out", str(tmp_path / "b.png")])
+    assert json.loads((tmp_path / "b.json").read_text())["setup"] is None
+    with pytest.raises(KeyError, match="unknown set-up 'nowhere'"):
+        main(["analyze", "attention", "--checkpoint", gen, "--setup", "nowhere"])

@@ -7,8 +7,10 @@ with the job file's chosen w and RETAIN α applied).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from collections.abc import Mapping
+from dataclasses import dataclass, replace
 from pathlib import Path
+from typing import Any
 
 from delock.checkpoint import CheckpointError
 from delock.run import checkpoint_record, has_record, load_run
@@ -23,12 +25,20 @@ class Checkpoint:
     action_repr: str
     guidance_scale: float = 1.0   # the w this checkpoint is rolled out with (a CPG job's choice)
     recipe: str = ""
+    # the set-up its scenes are rendered and simulated in, as the suite records one: a run's own (its
+    # demos' and evaluations'); None, the suite's default (a generalist, unless `in_setup` says otherwise)
+    setup: Mapping[str, Any] | None = None
 
     @property
     def suite_config(self):
         from delock.suites.tabletop.suite import TABLETOP
 
-        return TABLETOP.config(image_size=self.model.cfg.image_size, action_repr=self.action_repr)
+        return TABLETOP.config(image_size=self.model.cfg.image_size, action_repr=self.action_repr,
+                               setup=TABLETOP.setup(self.setup))
+
+    def in_setup(self, setup: Mapping[str, Any] | None) -> "Checkpoint":
+        """The same policy analysed in another set-up (a set-up record; None: the suite's default)."""
+        return replace(self, setup=setup)
 
 
 def default_base() -> Path:
@@ -49,7 +59,7 @@ def load_checkpoint(path: str | Path | None = None, label: str | None = None) ->
             raise ValueError(f"{path} is a {record.backend} run: the analysis tools read the tiny VLA's internals "
                              "(attention, replay, probes); `delock analyze meter` measures any backend's run")
         return Checkpoint(sampler.model, label or path.name, path, record.task, record.action_repr,
-                          recipe=record.recipe or "")
+                          recipe=record.recipe or "", setup=record.setup)
     if (path / "config.json").is_file():
         return Checkpoint(TINY.load_base(path), label or "generalist", path, None,
                           checkpoint_record(path).action_repr, recipe="pretrained")
@@ -73,4 +83,4 @@ def load_job(out_dir: str | Path, job: dict, base) -> Checkpoint:
         model.load_state_dict(interpolate_state_dicts(ck.model.state_dict(), base.state_dict(), float(sel["alpha"])))
         model.eval()
     return Checkpoint(model, spec["recipe"], ck.path, ck.task, ck.action_repr,
-                      float(sel.get("guidance_scale", 1.0)), spec["recipe"])
+                      float(sel.get("guidance_scale", 1.0)), spec["recipe"], ck.setup)

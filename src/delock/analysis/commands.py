@@ -50,11 +50,18 @@ class AttentionConfig:
     layers: tuple[int, ...] = ()          # prefix layers (default: all)
     camera: str = ""                      # default: third-person if the task gives it, else wrist
     seed: int = METER_SEED_OFFSET         # scene seeds are seed, seed + 1, ...
+    # the set-up every row's scenes are in (docs/suite.md "Set-ups"; None: the first post-training
+    # run's among the checkpoints, else the default), so the rows compare the same scenes
+    setup: str | None = None
     out: Path = Path("analysis_attention.png")
     threads: int = 1
 
     def __post_init__(self) -> None:
         _check_task(self.task)
+        if self.setup is not None:
+            from delock.suites.tabletop.suite import TABLETOP
+
+            TABLETOP.setup(self.setup)  # an unknown set-up is named before any model loads
         if self.scenes < 1 or not 0 <= self.show < self.scenes:
             raise ValueError(f"need scenes >= 1 and 0 <= show < scenes, got scenes={self.scenes}, show={self.show}")
         if self.camera not in ("", "third_person", "wrist"):
@@ -71,8 +78,14 @@ def attention(cfg: AttentionConfig) -> dict:
     conds = (spec.condition(cfg.condition_a), spec.condition(cfg.condition_b or _first_novel(cfg.task)))
     seeds = range(cfg.seed, cfg.seed + cfg.scenes)
     rows, report = [], []
-    for path in (cfg.checkpoint, *cfg.compare):
-        ck = load_checkpoint(path)
+    checkpoints = [load_checkpoint(path) for path in (cfg.checkpoint, *cfg.compare)]
+    if cfg.setup is not None:
+        from delock.suites.tabletop.suite import TABLETOP
+
+        setup = TABLETOP.setup_record(TABLETOP.setup(cfg.setup))
+    else:
+        setup = next((ck.setup for ck in checkpoints if ck.task is not None), None)
+    for ck in (ck.in_setup(setup) for ck in checkpoints):
         shift = attention_shift(ck.model, cfg.task, conds, seeds, ck.suite_config, cfg.camera or None,
                                 cfg.layers or None)
         rows.append((ck.label, shift))
@@ -82,9 +95,9 @@ def attention(cfg: AttentionConfig) -> dict:
               f"(shift {s['shift']:+.3f}, chance {s['chance']:.3f}, {cfg.scenes} scenes)")
     Path(cfg.out).parent.mkdir(parents=True, exist_ok=True)
     plot_attention(rows, cfg.out, scene=cfg.show)
-    atomic_write_json(Path(cfg.out).with_suffix(".json"), {"rows": report})
+    atomic_write_json(Path(cfg.out).with_suffix(".json"), {"rows": report, "setup": setup})
     print(f"wrote {cfg.out}")
-    return {"rows": report, "figure": str(cfg.out)}
+    return {"rows": report, "figure": str(cfg.out), "setup": setup}
 
 
 # ---- counterfactual replay ------------------------------------------------------------------

@@ -1,7 +1,8 @@
 """`write_analysis`: the analysis figures and tables of a finished `delock reproduce` run.
 
 Reads `jobs/*.json` and `runs/<task>-<recipe>-s<seed>/` of the run and the generalist at
-`cfg.base`, and writes into the run directory:
+`cfg.base`, every policy in the run's set-up (`setup.json`), and writes into the run directory
+(the jobs whose checkpoints are not in the directory, a merged shard's, are named and left out):
 
     analysis_attention_T3.png       T3 prompt→patch attention, trained vs novel prompt, for the
                                     generalist and the T3 runs of sft / delock (when present)
@@ -31,6 +32,26 @@ ATTENTION_SCENES, METER_EPISODES, METER_FRAMES, REPLAY_TRIALS = 50, 24, 2, 6
 def _jobs(out_dir: Path) -> list[dict]:
     jobs = [json.loads(p.read_text()) for p in sorted((out_dir / "jobs").glob("*.json"))]
     return [j for j in jobs if j["job"]["recipe"] != "pretrained" and "conditions" in j]
+
+
+def job_run_dir(out_dir: Path, job: dict) -> Path:
+    spec = job["job"]
+    return out_dir / "runs" / f"{spec['task']}-{spec['recipe']}-s{spec['seed']}"
+
+
+def with_checkpoints(out_dir: Path, jobs: list[dict]) -> tuple[list[dict], list[str]]:
+    """The jobs whose post-trained checkpoints are in this run directory, and the names of those
+    whose are not (a shard or an earlier invocation on another machine left only its job file)."""
+    from delock.run import has_record
+
+    here = [j for j in jobs if has_record(job_run_dir(out_dir, j))]
+    return here, [job_run_dir(out_dir, j).name for j in jobs if j not in here]
+
+
+def run_setup(out_dir: Path):
+    """The set-up record the run's demos and evaluations were in (`setup.json`; None: the default)."""
+    path = out_dir / "setup.json"
+    return json.loads(path.read_text())["record"] if path.exists() else None
 
 
 def _generalist_job(out_dir: Path) -> dict | None:
@@ -199,8 +220,9 @@ def write_analysis(out_dir: Path, cfg) -> dict:
     out_dir = Path(out_dir)
     if not (out_dir / "jobs").is_dir():
         raise FileNotFoundError(f"{out_dir} has no jobs/ folder: run `delock reproduce` first")
-    base = load_checkpoint(cfg.base, label="generalist")
-    jobs = _jobs(out_dir)
+    # the generalist is measured where the run's policies were: the run's set-up
+    base = load_checkpoint(cfg.base, label="generalist").in_setup(run_setup(out_dir))
+    jobs, without = with_checkpoints(out_dir, _jobs(out_dir))
     scales = tuple(getattr(cfg, "guidance_scales", None) or (1.0, 2.0))
     attention = _attention(out_dir, base, jobs)
     counterfactual = _counterfactual(out_dir, base, jobs, scales)
@@ -218,13 +240,17 @@ def write_analysis(out_dir: Path, cfg) -> dict:
     probes = _probes(out_dir, base, jobs, int(getattr(cfg, "trials", None) or 20))
     block = ("## Probes (benchmark appendix): invalid prompt, novel object by name, unseen objects\n\n"
              "Cells: trials doing the expected behaviour / trials, how many did the trained behaviour "
-             "instead, and what was acted on. Not part of Tables 2–3.\n\n" + probes["markdown"] + "\n")
+             "instead, and what was acted on. Not part of Tables 2–3."
+             + (f" The analysis covers the {len(jobs)} jobs whose checkpoints are in this run directory; "
+                f"{len(without)} ran elsewhere and left only their job files (analysis.json "
+                "`without_checkpoints`)." if without else "")
+             + "\n\n" + probes["markdown"] + "\n")
     atomic_write_bytes(out_dir / "probes.md", block.encode())
     result = {"figures": {"attention": attention["figure"], "counterfactual": counterfactual["figure"],
                           "meter": str(meter_path)},
               "probes_markdown": block, "probes": probes["rows"],
               "meter": {"points": points, "correlation": corr},
-              "attention": attention, "counterfactual": counterfactual,
-              "json": str(out_dir / "analysis.json")}
+              "attention": attention, "counterfactual": counterfactual, "setup": base.setup,
+              "without_checkpoints": without, "json": str(out_dir / "analysis.json")}
     atomic_write_json(out_dir / "analysis.json", {k: v for k, v in result.items() if k != "probes_markdown"})
     return result
