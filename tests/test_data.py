@@ -11,6 +11,7 @@ from delock.demos import GenerateConfig
 from delock.suites.tabletop.demos import generate_demos
 from delock.suites import TASKS
 from delock.suites.tabletop import SuiteConfig, TabletopEnv
+from delock.suites.tabletop.setup import Setup, get_setup
 
 
 @pytest.fixture(scope="module")
@@ -157,6 +158,12 @@ def test_generate_config_and_cli(tmp_path, monkeypatch, capsys):
     assert ds.prompts == ["open upper microwave"] * 3 and ds.meta["condition"] == "novel_upper"
     cli.main(["data", "generate", "--pretrain", "4", "--out", "pre"])
     assert DemoDataset.load(tmp_path / "pre").num_episodes == 4
+    # demos in a set-up: each episode records it (before: no --setup, every demo in the default)
+    with pytest.raises(KeyError, match="unknown set-up 'nowhere'"):
+        GenerateConfig(task="T6", setup="nowhere")
+    cli.main(["data", "generate", "--task", "T6", "--episodes", "2", "--setup", "deployment"])
+    deployed = DemoDataset.load(tmp_path / "data" / "tabletop" / "T6-2-s0-deployment")
+    assert [Setup.from_dict(e["setup"]) for e in deployed.episodes] == [get_setup("deployment")] * 2
     cli.main(["suite", "show", "T5", "--out", "t5.png", "--seeds", "2"])
     assert (tmp_path / "t5.png").stat().st_size > 0 and (tmp_path / "t5.gif").stat().st_size > 0
     assert "wrote t5.gif" in capsys.readouterr().out

@@ -28,10 +28,13 @@ class GenerateConfig:
     out: Path | None = None
     """output directory (default: data/<suite>/<task or pretrain>-<episodes>-s<seed>)"""
     image_size: int = 64
+    setup: str | None = None
+    """the suite's set-up the demos are in (docs/suite.md "Set-ups"; None: its default); each episode records it"""
     overwrite: bool = False
 
     def __post_init__(self) -> None:
         suite = get_suite(self.suite)
+        suite.setup(self.setup)  # an unknown set-up is named before any episode
         if (self.task is None) == (self.pretrain is None):
             raise ValueError("pass exactly one of --task T1..T8 or --pretrain N")
         if self.task is not None:
@@ -53,13 +56,15 @@ class GenerateConfig:
         return self.episodes if self.task is not None else int(self.pretrain)
 
     def out_dir(self) -> Path:
-        return self.out or Path("data") / self.suite / f"{self.source}-{self.count}-s{self.seed}"
+        where = "" if self.setup is None else f"-{self.setup}"
+        return self.out or Path("data") / self.suite / f"{self.source}-{self.count}-s{self.seed}{where}"
 
 
 def run(cfg: GenerateConfig) -> None:
     t0 = time.perf_counter()
     suite = get_suite(cfg.suite)
-    ds = suite.generate_demos(cfg.source, cfg.count, cfg.seed, suite.config(image_size=cfg.image_size), cfg.condition)
+    config = suite.config(image_size=cfg.image_size, setup=suite.setup(cfg.setup))
+    ds = suite.generate_demos(cfg.source, cfg.count, cfg.seed, config, cfg.condition)
     t1 = time.perf_counter()
     path = ds.save(cfg.out_dir(), overwrite=cfg.overwrite)
     t2 = time.perf_counter()
