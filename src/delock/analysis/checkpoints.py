@@ -67,6 +67,12 @@ def load_checkpoint(path: str | Path | None = None, label: str | None = None) ->
                           f"directory (config.json); a trainer checkpoint must be exported first")
 
 
+def job_run_dir(out_dir: str | Path, job: dict) -> Path:
+    """Where a reproduce job's run (its checkpoint) lies in the run directory."""
+    spec = job["job"]
+    return Path(out_dir) / "runs" / f"{spec['task']}-{spec['recipe']}-s{spec['seed']}"
+
+
 def load_job(out_dir: str | Path, job: dict, base) -> Checkpoint:
     """The policy a reproduce job evaluated: its run's model at its chosen w, RETAIN-merged with
     the generalist `base` (a TinyVLA) at its chosen α."""
@@ -74,8 +80,7 @@ def load_job(out_dir: str | Path, job: dict, base) -> Checkpoint:
     from delock.merge import interpolate_state_dicts
 
     spec = job["job"]
-    name = f"{spec['task']}-{spec['recipe']}-s{spec['seed']}"
-    ck = load_checkpoint(Path(out_dir) / "runs" / name, label=spec["recipe"])
+    ck = load_checkpoint(job_run_dir(out_dir, job), label=spec["recipe"])
     sel = job.get("selection") or {}
     model = ck.model
     if "alpha" in sel:

@@ -34,18 +34,20 @@ def _jobs(out_dir: Path) -> list[dict]:
     return [j for j in jobs if j["job"]["recipe"] != "pretrained" and "conditions" in j]
 
 
-def job_run_dir(out_dir: Path, job: dict) -> Path:
-    spec = job["job"]
-    return out_dir / "runs" / f"{spec['task']}-{spec['recipe']}-s{spec['seed']}"
-
-
 def with_checkpoints(out_dir: Path, jobs: list[dict]) -> tuple[list[dict], list[str]]:
     """The jobs whose post-trained checkpoints are in this run directory, and the names of those
     whose are not (a shard or an earlier invocation on another machine left only its job file)."""
+    from delock.analysis.checkpoints import job_run_dir
     from delock.run import has_record
 
-    here = [j for j in jobs if has_record(job_run_dir(out_dir, j))]
-    return here, [job_run_dir(out_dir, j).name for j in jobs if j not in here]
+    here, elsewhere = [], []
+    for job in jobs:
+        run = job_run_dir(out_dir, job)
+        if has_record(run):
+            here.append(job)
+        else:
+            elsewhere.append(run.name)
+    return here, elsewhere
 
 
 def run_setup(out_dir: Path):
